@@ -1,0 +1,123 @@
+"""Feeding grains into the box inside the compiled loop, and the relaxation test.
+
+Grains are written into the next free slot (slots are filled in order) at a
+random free horizontal position of the insertion band, with a random
+orientation in [0, pi) and a random velocity, from a PRNG key folded with the
+step number, so a seed reproduces a run exactly. Room is checked against the
+most recently inserted grains (the only ones that can still be in the band).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .geometry import Body, segment_distance
+from .state import Feed, Model, Params, SimState
+
+_ROOM = 0.1  # [w] clearance required at insertion
+_SETTLED_SPEED = 0.5  # [sqrt(g w)] grains slower than this define the surface
+
+
+def surface_height(params: Params, state: SimState):
+    """Top of the settled part of the deposit [w] (0 on an empty box)."""
+    g = state.grains
+    top = g.position[:, 1] + g.half_length * jnp.abs(jnp.sin(g.angle)) + g.radius
+    speed2 = jnp.sum(g.velocity**2, axis=1)
+    settled = g.active & (speed2 < (_SETTLED_SPEED**2) * params.gravity)
+    return jnp.maximum(jnp.max(jnp.where(settled, top, 0.0)), 0.0)
+
+
+def insert(model: Model, params: Params, state: SimState) -> SimState:
+    """Insert one grain if it is time and there is room (a no-op otherwise)."""
+    feed, grains = state.feed, state.grains
+    n, m, recent = model.n_slots, model.insert_candidates, model.insert_recent
+    dtype = grains.position.dtype
+    due = (feed.inserted < params.n_target) & (state.step >= feed.next_insert)
+
+    key = jax.random.fold_in(feed.key, state.step)
+    k_x, k_angle, k_v = jax.random.split(key, 3)
+    angle = jax.random.uniform(k_angle, (m,), dtype, 0.0, jnp.pi)
+    a, r = params.grain_half_length, params.grain_radius
+    reach = a * jnp.abs(jnp.cos(angle)) + r + _ROOM
+    u = jax.random.uniform(k_x, (m,), dtype)
+    x = reach + u * (params.box_width - 2.0 * reach)
+    if model.insertion == "surface":
+        y0 = surface_height(params, state) + params.insert_height
+    else:
+        y0 = params.insert_height
+    y = jnp.full((m,), y0, dtype)
+    velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
+
+    # room against the most recently inserted grains
+    idx = feed.inserted - 1 - jnp.arange(recent)
+    ok_idx = idx >= 0
+    idx = jnp.clip(idx, 0, n - 1)
+    other = Body(grains.position[idx, 0], grains.position[idx, 1], jnp.cos(grains.angle[idx]),
+                 jnp.sin(grains.angle[idx]), grains.half_length[idx], grains.radius[idx])
+    cand = Body(x[:, None], y[:, None], jnp.cos(angle)[:, None], jnp.sin(angle)[:, None],
+                jnp.full((m, 1), a, dtype), jnp.full((m, 1), r, dtype))
+    dist = segment_distance(cand, Body(*(f[None, :] for f in other)))
+    clear = jnp.all((dist > r + other.r[None, :] + _ROOM) | ~ok_idx[None, :], axis=1)
+    choice = jnp.argmax(clear)
+    go = due & jnp.any(clear)
+
+    slot = jnp.minimum(feed.inserted, n - 1)
+    put = lambda arr, value: arr.at[slot].set(jnp.where(go, value, arr[slot]))  # noqa: E731
+    grains = grains.replace(
+        position=put(grains.position, jnp.stack([x[choice], y0])),
+        angle=put(grains.angle, angle[choice]),
+        velocity=put(grains.velocity, velocity),
+        angular_velocity=put(grains.angular_velocity, 0.0),
+        acceleration=put(grains.acceleration, jnp.zeros(2, dtype)),
+        angular_acceleration=put(grains.angular_acceleration, 0.0),
+        half_length=put(grains.half_length, a),
+        radius=put(grains.radius, r),
+        mass=put(grains.mass, params.grain_mass),
+        inertia=put(grains.inertia, params.grain_inertia),
+        active=put(grains.active, True),
+    )
+    if grains.higher is not None:
+        grains = grains.replace(higher=put(grains.higher, jnp.zeros((3, 3), dtype)))
+    next_insert = jnp.where(go, state.step + params.feed_interval,
+                            jnp.where(due, state.step + 1, feed.next_insert))
+    feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert)
+    return state.replace(grains=grains, feed=feed)
+
+
+def kinetic_energy(state: SimState):
+    """Mean kinetic energy per active grain, translation plus rotation [kg w^2/s^2]."""
+    g = state.grains
+    e = 0.5 * g.mass * jnp.sum(g.velocity**2, axis=1) + 0.5 * g.inertia * g.angular_velocity**2
+    count = jnp.maximum(jnp.sum(g.active), 1)
+    return jnp.sum(jnp.where(g.active, e, 0.0)) / count
+
+
+def progress(params: Params, state: SimState) -> SimState:
+    """Track the feeding kinetic energy and decide relaxation (after a step)."""
+    feed = state.feed
+    ke = state.kinetic_energy
+    feeding = feed.inserted < params.n_target
+    just_fed = (~feeding) & (feed.feed_end_step < 0)
+    feed_end = jnp.where(just_fed, state.step, feed.feed_end_step)
+    ke_sum = feed.ke_feed_sum + jnp.where(feeding, ke, 0.0)
+    ke_steps = feed.ke_feed_steps + feeding.astype(jnp.int32)
+    reference = ke_sum / jnp.maximum(ke_steps, 1)
+    relaxed = (~feeding) & (ke < params.relax_threshold * reference)
+    out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
+    feed = feed.replace(ke_feed_sum=ke_sum, ke_feed_steps=ke_steps, feed_end_step=feed_end,
+                        relaxed=feed.relaxed | relaxed, done=feed.done | relaxed | out_of_time)
+    return state.replace(feed=feed)
+
+
+def empty_feed(seed: int) -> Feed:
+    return Feed(
+        key=jax.random.PRNGKey(seed),
+        inserted=jnp.array(0, jnp.int32),
+        next_insert=jnp.array(0, jnp.int32),
+        ke_feed_sum=jnp.array(0.0),
+        ke_feed_steps=jnp.array(0, jnp.int32),
+        feed_end_step=jnp.array(-1, jnp.int32),
+        relaxed=jnp.array(False),
+        done=jnp.array(False),
+    )

@@ -1,0 +1,293 @@
+"""From a :class:`~jaxdem.scene.Scene` (SI units) to the compiled world.
+
+Internal unit system: length = grain width ``w``, time = second, mass = kg.
+Hence forces are in ``kg w / s^2`` (``w`` newtons), Hertz stiffness becomes
+``k_n sqrt(w)``, gravity ``g / w`` widths per second squared. 2D stresses in
+``kg / s^2`` are the same number in SI (N/m), whatever ``w`` is.
+
+The time step follows SPEC 3 with one correction: a contact at a rod's tip
+also turns the rod, so the effective mass of a contact is the reduced mass
+``1 / (1/m + a^2/I)`` of each body, not ``m`` (for d = 10 it is 0.29 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import integrators
+from .deposition import empty_feed
+from .forces import system_forces
+from .neighbors import build, empty_contacts
+from .scene import ConfigError, Scene
+from .shapes import stadium_area, stadium_inertia
+from .state import Grains, Model, Params, SimState
+
+PARK = -10.0  # [w] where empty slots wait
+
+
+@dataclasses.dataclass(frozen=True)
+class Wall:
+    """A fixed spherocylinder wall between two core endpoints [w]."""
+
+    start: tuple
+    end: tuple
+    radius: float = 0.5
+    cohesive: bool = True
+
+
+class Simulation(NamedTuple):
+    model: Model
+    params: Params
+    state: SimState
+
+
+class TimeStep(NamedTuple):
+    contact_time: float  # t_c [s]
+    impact_duration: float  # Hertz collision at the largest impact speed [s]
+    oscillation_period: float  # at the largest expected overlap [s]
+    dt: float  # chosen step [s]
+    stable_dt: float  # above this a step is refused as unstable (warned) [s]
+    impact_speed: float  # [m/s]
+    max_overlap: float  # largest expected overlap [w]
+
+
+def dtype_of(scene: Scene):
+    if scene.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def grain_constants(scene: Scene):
+    """Mass [kg], inertia [kg w^2], reduced tip mass [kg] of one grain."""
+    a, r = scene.half_length, scene.radius
+    density_w = scene.density * scene.width**2  # kg per w^2
+    mass = density_w * stadium_area(a, r)
+    inertia = stadium_inertia(a, r, density_w)
+    reduced = 1.0 / (1.0 / mass + a * a / inertia)
+    return mass, inertia, reduced
+
+
+def box_geometry(scene: Scene):
+    """Insertion height and grid top [w] for the scene's deposition protocol."""
+    phi = 0.25 if scene.bond_number > 0 else 0.45
+    pile = scene.n_grains * scene.grain_area / (scene.box_width * phi)
+    if scene.insertion == "surface":
+        band = scene.drop_height
+        top = pile + scene.drop_height + scene.aspect_ratio + 2.0
+    else:
+        band = scene.box_height if scene.box_height > 0 else pile + scene.aspect_ratio + 4.0
+        top = band + scene.aspect_ratio + 2.0
+    return band, top
+
+
+def time_step(scene: Scene) -> TimeStep:
+    """Contact time and default ``dt`` (SPEC 3, with rotation in the effective mass)."""
+    w, g = scene.width, scene.gravity
+    k = scene.k_n * math.sqrt(w)
+    mass, _, reduced = grain_constants(scene)
+    m_pair = 0.5 * reduced
+    band, top = box_geometry(scene)
+    fall = scene.drop_height if scene.insertion == "surface" else band
+    v = math.sqrt(2.0 * (g / w) * fall) + math.sqrt(2.0) * scene.insert_speed / w  # w/s
+    impact = 2.94 * (1.25 * m_pair / k) ** 0.4 * v**-0.2
+    d_impact = (1.25 * m_pair * v * v / k) ** 0.4
+    d_rest = ((scene.bond_number + 1.0) * mass * (g / w) / k) ** (2.0 / 3.0)
+    d_max = max(d_impact, d_rest)
+    period = 2.0 * math.pi * math.sqrt(m_pair / (1.5 * k * math.sqrt(d_max)))
+    t_c = min(impact, period)
+    dt = scene.dt if scene.dt > 0 else t_c / scene.dt_fraction
+    return TimeStep(t_c, impact, period, dt, t_c / 10.0, v * w, d_max)
+
+
+def default_capacity(scene: Scene) -> int:
+    return scene.neighbor_capacity or int(8 + math.ceil(scene.aspect_ratio))
+
+
+def _cell_capacity(cell, area):
+    return int(math.ceil(1.5 * cell * cell / area)) + 4
+
+
+def check_precision(scene: Scene, top: float):
+    """float32 must resolve overlaps and the cohesion range at the top of the box."""
+    if scene.dtype != "float32":
+        return
+    spacing = 2.0 ** (math.floor(math.log2(max(top, 1.0))) - 23)
+    need = scene.cohesion_range / 4.0 if scene.bond_number > 0 else 1e-4
+    if spacing > need:
+        raise ConfigError(
+            f"dtype: float32 spacing {spacing:.2g} w at height {top:.0f} w cannot resolve "
+            f"{'the cohesion range' if scene.bond_number > 0 else 'overlaps'} "
+            f"({need:.2g} w); use dtype = \"float64\"")
+
+
+def box_walls(scene: Scene, top: float) -> list:
+    """Bottom and side walls: long fixed spherocylinders, inner faces at y=0, x=0, x=W."""
+    W, r = scene.box_width, 0.5
+    reach = W + top + 10.0
+    cohesive = scene.wall_cohesion
+    return [
+        Wall((-reach, -r), (W + reach, -r), r, cohesive),
+        Wall((-r, -reach), (-r, 2.0 * top + 10.0), r, cohesive),
+        Wall((W + r, -reach), (W + r, 2.0 * top + 10.0), r, cohesive),
+    ]
+
+
+def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float,
+                band: float) -> Params:
+    dtype = dtype_of(scene)
+    w = scene.width
+    k = scene.k_n * math.sqrt(w)
+    mass, inertia, _ = grain_constants(scene)
+    start = np.array([wl.start for wl in walls], float).reshape(-1, 2)
+    end = np.array([wl.end for wl in walls], float).reshape(-1, 2)
+    axis = end - start
+    length = np.linalg.norm(axis, axis=1)
+    unit = axis / np.where(length > 0, length, 1.0)[:, None]
+    centre = 0.5 * (start + end)
+    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    feed_rate = scene.feed_rate
+    if feed_rate <= 0:
+        feed_rate = 0.25 * (scene.box_width / scene.aspect_ratio) / math.sqrt(
+            2.0 * scene.aspect_ratio * w / scene.gravity)
+    interval = max(1, int(round(1.0 / (feed_rate * dt))))
+    return Params(
+        k_n=f(k), k_t=f(scene.kt_over_kn * k), gamma_n=f(scene.gamma_n_over_gamma_t * scene.gamma_t),
+        gamma_t=f(scene.gamma_t), mu=f(scene.mu),
+        cohesion_acceleration=f(scene.bond_number * scene.gravity / w),
+        cohesion_range=f(scene.cohesion_range), gravity=f(scene.gravity / w), dt=f(dt),
+        skin=f(scene.skin), cell_size=f(cell_size),
+        wall_x=f(centre[:, 0]), wall_y=f(centre[:, 1]), wall_ux=f(unit[:, 0]), wall_uy=f(unit[:, 1]),
+        wall_a=f(0.5 * length), wall_r=f([wl.radius for wl in walls]),
+        wall_cohesion=f([1.0 if wl.cohesive else 0.0 for wl in walls]),
+        grain_half_length=f(scene.half_length), grain_radius=f(scene.radius), grain_mass=f(mass),
+        grain_inertia=f(inertia), box_width=f(scene.box_width), insert_height=f(band),
+        feed_interval=jnp.asarray(interval, jnp.int32), insert_speed=f(scene.insert_speed / w),
+        n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
+        relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
+    )
+
+
+def _empty_grains(n: int, dtype, gear: bool) -> Grains:
+    z = jnp.zeros
+    grains = Grains(
+        position=jnp.full((n, 2), PARK, dtype), angle=z((n,), dtype), velocity=z((n, 2), dtype),
+        angular_velocity=z((n,), dtype), acceleration=z((n, 2), dtype),
+        angular_acceleration=z((n,), dtype), half_length=z((n,), dtype), radius=z((n,), dtype),
+        mass=jnp.ones((n,), dtype), inertia=jnp.ones((n,), dtype), active=z((n,), bool),
+    )
+    return integrators.gear_init(grains) if gear else grains
+
+
+def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
+    feed = empty_feed(seed)
+    feed = feed.replace(ke_feed_sum=jnp.asarray(0.0, dtype))
+    return SimState(
+        grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
+        step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),
+        error=jnp.array(0, jnp.int32), error_step=jnp.array(-1, jnp.int32),
+        error_grain=jnp.array(-1, jnp.int32), error_value=jnp.asarray(0.0, dtype),
+    )
+
+
+def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gravity=True):
+    nx = int(math.ceil(scene.box_width / cell_size)) + 1
+    ny = int(math.ceil(top / cell_size)) + 1
+    return Model(
+        n_slots=n_slots, capacity=default_capacity(scene),
+        cell_capacity=_cell_capacity(cell_size, scene.grain_area), grid_shape=(nx, ny),
+        n_walls=n_walls, integrator=scene.integrator, cohesion=scene.bond_number > 0,
+        friction=scene.mu > 0 and scene.kt_over_kn > 0,
+        damping=scene.gamma_t > 0 and scene.gamma_n_over_gamma_t > 0,
+        gravity=gravity and scene.gravity > 0, deposition=deposition, insertion=scene.insertion,
+    )
+
+
+def warn_unstable(scene: Scene, ts: TimeStep):
+    if scene.dt > 0 and scene.dt > ts.stable_dt:
+        warnings.warn(
+            f"dt: {scene.dt:.3g} s is above the stable limit {ts.stable_dt:.3g} s "
+            f"(contact time {ts.contact_time:.3g} s / 10)", RuntimeWarning, stacklevel=3)
+
+
+def prepare_deposition(scene: Scene) -> Simulation:
+    """The paper's deposition: empty box, grains fed inside the compiled loop."""
+    ts = time_step(scene)
+    warn_unstable(scene, ts)
+    band, top = box_geometry(scene)
+    check_precision(scene, top)
+    dtype = dtype_of(scene)
+    cell = scene.aspect_ratio + scene.skin
+    walls = box_walls(scene, top)
+    model = _static_model(scene, scene.n_grains, len(walls), cell, top, deposition=True)
+    params = make_params(scene, walls, ts.dt, cell, band)
+    grains = _empty_grains(model.n_slots, dtype, scene.integrator == "gear")
+    return Simulation(model, params, _initial_state(model, grains, scene.seed, dtype))
+
+
+def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_velocity=None,
+                          walls: Sequence[Wall] = (), gravity: bool = True, dt: float = 0.0,
+                          half_length=None, extent: float = 0.0) -> Simulation:
+    """An explicit configuration of grains (tests, calibration, experiments).
+
+    Args:
+        scene: material, contact law and numerics (its box and feed are unused).
+        position: (N, 2) centres [w]; angle: (N,) [rad].
+        velocity: (N, 2) [m/s]; angular_velocity: (N,) [rad/s]; zero if omitted.
+        walls: fixed walls; gravity: whether gravity acts.
+        dt: time step [s]; 0 takes the scene's (``Scene.dt`` or ``t_c / dt_fraction``).
+        half_length: (N,) per-grain core half-lengths [w]; the scene's by default.
+        extent: size of the region the grains explore [w] (grid and precision).
+    """
+    position = np.asarray(position, float).reshape(-1, 2)
+    n = position.shape[0]
+    angle = np.asarray(angle, float).reshape(n)
+    ts = time_step(scene)
+    warn_unstable(scene, ts)
+    dt = dt or ts.dt
+    dtype = dtype_of(scene)
+    w = scene.width
+    a = np.full(n, scene.half_length) if half_length is None else np.asarray(half_length, float)
+    r = np.full(n, scene.radius)
+    density_w = scene.density * w * w
+    mass = density_w * stadium_area(a, r)
+    inertia = np.array([stadium_inertia(ai, ri, density_w) for ai, ri in zip(a, r)])
+    top = max(extent, float(np.max(np.abs(position))) + float(np.max(a)) + 2.0)
+    check_precision(scene, top)
+    cell = 2.0 * float(np.max(a) + np.max(r)) + scene.skin
+    # the grid covers [0, top]^2; grains outside are clamped into the edge cells,
+    # which never loses a pair (clamping only brings cells closer)
+    model = _static_model(scene, n, len(walls), cell, top, deposition=False, gravity=gravity)
+    model = dataclasses.replace(model, grid_shape=(int(math.ceil(top / cell)) + 1,) * 2)
+    params = make_params(scene, walls, dt, cell, 0.0)
+    v = np.zeros((n, 2)) if velocity is None else np.asarray(velocity, float).reshape(n, 2) / w
+    om = np.zeros(n) if angular_velocity is None else np.asarray(angular_velocity, float).reshape(n)
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    grains = Grains(
+        position=f(position), angle=f(angle), velocity=f(v), angular_velocity=f(om),
+        acceleration=jnp.zeros((n, 2), dtype), angular_acceleration=jnp.zeros((n,), dtype),
+        half_length=f(a), radius=f(r), mass=f(mass), inertia=f(inertia),
+        active=jnp.ones((n,), bool))
+    if scene.integrator == "gear":
+        grains = integrators.gear_init(grains)
+    state = _initial_state(model, grains, scene.seed, dtype)
+    state = state.replace(contacts=build(model, params, grains, state.contacts))
+    return Simulation(model, params, with_accelerations(model, params, state))
+
+
+def with_accelerations(model: Model, params: Params, state: SimState) -> SimState:
+    """Set accelerations from the forces at the current state (springs untouched)."""
+    f = system_forces(model, params.replace(dt=jnp.zeros_like(params.dt)), state.grains,
+                      state.contacts)
+    g = state.grains
+    act = g.active
+    acc = jnp.where(act[:, None], f.force / g.mass[:, None], 0.0)
+    ang = jnp.where(act, f.torque / g.inertia, 0.0)
+    return state.replace(grains=g.replace(acceleration=acc, angular_acceleration=ang))

@@ -1,0 +1,142 @@
+"""Fixed-capacity Verlet neighbour lists built from a cell grid.
+
+A pair ``(i, j)`` is listed (in both rows: the list is full, so forces need no
+scatter) when the distance between the two core segments is below
+``R_i + R_j + skin``. The list stays valid while every core endpoint has moved
+less than ``skin / 2`` since the build: every point of a segment is a convex
+combination of its endpoints, so no segment distance can then have shrunk by
+more than ``skin``.
+
+Capacities are static (:class:`jaxdem.state.Model`). An overflowing list or cell
+sets ``Contacts.overflow``; the runner re-allocates on the host and re-runs the
+chunk, so a contact is never silently missing. Tangential springs are carried
+across a rebuild by matching neighbour indices, never list slots.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .geometry import Body, N_SLOTS, segment_distance
+from .state import Contacts, Grains, Model, Params
+
+_FAR = 1e9  # reference endpoint that forces a rebuild
+
+
+def grain_bodies(grains: Grains) -> Body:
+    return Body(
+        grains.position[:, 0], grains.position[:, 1],
+        jnp.cos(grains.angle), jnp.sin(grains.angle),
+        grains.half_length, grains.radius,
+    )
+
+
+def core_ends(grains: Grains):
+    """Core endpoints ``(x0, y0, x1, y1)`` per grain, shape (N, 4) [w]."""
+    c, s = jnp.cos(grains.angle), jnp.sin(grains.angle)
+    a = grains.half_length
+    x, y = grains.position[:, 0], grains.position[:, 1]
+    return jnp.stack([x - a * c, y - a * s, x + a * c, y + a * s], axis=-1)
+
+
+def empty_contacts(model: Model, dtype) -> Contacts:
+    n, k, nw = model.n_slots, model.capacity, model.n_walls
+    return Contacts(
+        neighbors=jnp.full((n, k), n, jnp.int32),
+        pair_spring=jnp.zeros((n, k, N_SLOTS), dtype),
+        wall_spring=jnp.zeros((n, nw, N_SLOTS), dtype),
+        reference_ends=jnp.full((n, 4), _FAR, dtype),
+        overflow=jnp.array(False),
+        max_neighbors=jnp.array(0, jnp.int32),
+        max_cell=jnp.array(0, jnp.int32),
+        rebuilds=jnp.array(0, jnp.int32),
+    )
+
+
+def needs_rebuild(grains: Grains, contacts: Contacts, skin) -> jnp.ndarray:
+    """True when some active core endpoint moved more than ``skin / 2``."""
+    d = core_ends(grains) - contacts.reference_ends
+    d0 = d[:, 0] ** 2 + d[:, 1] ** 2
+    d1 = d[:, 2] ** 2 + d[:, 3] ** 2
+    moved = jnp.maximum(d0, d1) > (0.5 * skin) ** 2
+    return jnp.any(moved & grains.active)
+
+
+def _cell_table(model: Model, cell_id, n_cells):
+    """(n_cells + 1, C) table of grain slots per cell, padded with N; and max occupancy."""
+    n, cap = model.n_slots, model.cell_capacity
+    order = jnp.argsort(cell_id)
+    sorted_ids = cell_id[order]
+    first = jnp.searchsorted(sorted_ids, jnp.arange(n_cells + 1), side="left")
+    rank = jnp.arange(n) - first[sorted_ids]
+    table = jnp.full((n_cells + 1, cap), n, jnp.int32)
+    rows = jnp.where(sorted_ids < n_cells, sorted_ids, n_cells)
+    cols = jnp.where((rank < cap) & (sorted_ids < n_cells), rank, cap)
+    table = table.at[rows, cols].set(order.astype(jnp.int32), mode="drop")
+    table = table.at[n_cells].set(n)
+    counts = first[1:] - first[:-1]
+    return table, jnp.max(counts[:n_cells])
+
+
+def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contacts:
+    """Rebuild the list from the grid and carry springs over by neighbour identity."""
+    n, k = model.n_slots, model.capacity
+    nx, ny = model.grid_shape
+    n_cells = nx * ny
+    x, y = grains.position[:, 0], grains.position[:, 1]
+    cs = params.cell_size
+    cx = jnp.clip(jnp.floor(x / cs), 0, nx - 1).astype(jnp.int32)
+    cy = jnp.clip(jnp.floor(y / cs), 0, ny - 1).astype(jnp.int32)
+    cell_id = jnp.where(grains.active, cy * nx + cx, n_cells)
+    table, max_cell = _cell_table(model, cell_id, n_cells)
+
+    offsets = jnp.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], jnp.int32)
+    ncx = cx[:, None] + offsets[None, :, 0]
+    ncy = cy[:, None] + offsets[None, :, 1]
+    inside = (ncx >= 0) & (ncx < nx) & (ncy >= 0) & (ncy < ny)
+    neighbour_cells = jnp.where(inside, ncy * nx + ncx, n_cells)  # (N, 9)
+    candidates = table[neighbour_cells].reshape(n, -1)  # (N, 9C)
+
+    bodies = grain_bodies(grains)
+    safe = jnp.minimum(candidates, n - 1)
+    bj = Body(*(f[safe] for f in bodies))
+    bi = Body(*(f[:, None] for f in bodies))
+    dist = segment_distance(bi, bj)
+    cutoff = grains.radius[:, None] + grains.radius[safe] + params.skin
+    keep = (candidates < n) & (candidates != jnp.arange(n)[:, None]) & (dist < cutoff)
+    keep = keep & grains.active[:, None]
+    count = jnp.sum(keep, axis=1)
+    column = jnp.cumsum(keep, axis=1) - 1
+    column = jnp.where(keep & (column < k), column, k)
+    rows = jnp.broadcast_to(jnp.arange(n)[:, None], column.shape)
+    neighbors = jnp.full((n, k + 1), n, jnp.int32)
+    neighbors = neighbors.at[rows, column].set(candidates.astype(jnp.int32), mode="drop")[:, :k]
+
+    # springs follow the neighbour, not the list slot
+    same = (old.neighbors[:, None, :] == neighbors[:, :, None]) & (neighbors[:, :, None] < n)
+    pair_spring = jnp.einsum("ikl,ils->iks", same.astype(old.pair_spring.dtype), old.pair_spring)
+
+    max_count = jnp.max(count)
+    overflow = old.overflow | (max_count > k) | (max_cell > model.cell_capacity)
+    return Contacts(
+        neighbors=neighbors,
+        pair_spring=pair_spring,
+        wall_spring=old.wall_spring,
+        reference_ends=core_ends(grains),
+        overflow=overflow,
+        max_neighbors=jnp.maximum(old.max_neighbors, max_count.astype(jnp.int32)),
+        max_cell=jnp.maximum(old.max_cell, max_cell.astype(jnp.int32)),
+        rebuilds=old.rebuilds + 1,
+    )
+
+
+def brute_force_pairs(grains: Grains, skin) -> jnp.ndarray:
+    """(N, N) bool: pairs within ``R_i + R_j + skin`` by all-pairs search (tests)."""
+    b = grain_bodies(grains)
+    bi = Body(*(f[:, None] for f in b))
+    bj = Body(*(f[None, :] for f in b))
+    dist = segment_distance(bi, bj)
+    cutoff = grains.radius[:, None] + grains.radius[None, :] + skin
+    n = grains.active.shape[0]
+    both = grains.active[:, None] & grains.active[None, :]
+    return (dist < cutoff) & both & ~jnp.eye(n, dtype=bool)

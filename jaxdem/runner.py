@@ -1,0 +1,207 @@
+"""The host side: chunks of ``lax.scan``, flag checks, re-allocation, checkpoints.
+
+This is the only module that crosses the host/device boundary during a run.
+State always carries a leading batch axis ``B`` (``B = 1`` for a single scene).
+After each chunk the host reads a handful of scalars: neighbour overflow (the
+list is re-allocated larger and the chunk re-run from its start), blow-ups
+(raised as :class:`~jaxdem.errors.SimulationError` with step, grain and cause)
+and, for depositions, whether every scene has finished.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import CapacityError, SimulationError
+from .model import Simulation
+from .neighbors import build
+from .state import Model, Params, SimState
+from .step import make_batched_step
+
+MAX_CAPACITY = 512
+
+
+def stack(sims) -> Simulation:
+    """Stack single-scene simulations (same static model) along a new batch axis."""
+    models = {s.model for s in sims}
+    if len(models) != 1:
+        raise ValueError("stack: scenes need one static model (capacities, physics terms)")
+    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.params for s in sims])
+    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.state for s in sims])
+    return Simulation(sims[0].model, params, state)
+
+
+def batched(sim: Simulation) -> Simulation:
+    """A single-scene simulation as a batch of one."""
+    return stack([sim])
+
+
+def index(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+_CHUNKS: dict = {}
+
+
+def chunk_fn(model: Model, length: int):
+    """Compiled ``(params, state) -> state`` advancing ``length`` batched steps."""
+    key = (model, length)
+    if key not in _CHUNKS:
+        step = make_batched_step(model)
+
+        def chunk(params, state):
+            def body(s, _):
+                return step(params, s), None
+
+            return jax.lax.scan(body, state, None, length=length)[0]
+
+        _CHUNKS[key] = jax.jit(chunk)
+    return _CHUNKS[key]
+
+
+def reallocate(model: Model, params: Params, state: SimState):
+    """Grow neighbour and cell capacity to the sizes seen, rebuild the lists."""
+    c = state.contacts
+    need_k = int(np.max(np.asarray(c.max_neighbors)))
+    need_c = int(np.max(np.asarray(c.max_cell)))
+    capacity = max(model.capacity, int(math.ceil(need_k * 1.25)) + 2)
+    cell_capacity = max(model.cell_capacity, int(math.ceil(need_c * 1.25)) + 2)
+    if capacity > MAX_CAPACITY:
+        raise CapacityError(
+            f"neighbour list needs {need_k} neighbours per grain (limit {MAX_CAPACITY}): "
+            "grains are interpenetrating or the skin is far too large")
+    new_model = model.with_capacity(capacity, cell_capacity)
+    return new_model, rebuild_lists(new_model, params, state)
+
+
+def rebuild_lists(model: Model, params: Params, state: SimState) -> SimState:
+    """Rebuild lists at ``model``'s capacity, springs carried over (batched)."""
+    def one(p, s):
+        old = s.contacts.replace(overflow=jnp.array(False))
+        fresh = build(model, p, s.grains, old)
+        return s.replace(contacts=fresh)
+
+    return jax.jit(jax.vmap(one))(params, state)
+
+
+@dataclasses.dataclass
+class Runner:
+    """Advance a batch of scenes in chunks.
+
+    Attributes:
+        model, params, state: the batched simulation (leading axis ``B``).
+        chunk_steps: steps per compiled chunk.
+        hint: appended to blow-up messages (e.g. the time-step limit).
+        progress: ``callable(runner)`` called after each chunk, or None.
+        checkpoint: ``callable(runner)`` called every ``checkpoint_seconds``.
+    """
+
+    model: Model
+    params: Params
+    state: SimState
+    chunk_steps: int = 2000
+    hint: str = ""
+    progress: Optional[Callable] = None
+    checkpoint: Optional[Callable] = None
+    checkpoint_seconds: float = 300.0
+    wall_seconds: float = 0.0  # time spent integrating
+    reallocations: int = 0
+
+    @classmethod
+    def from_simulation(cls, sim: Simulation, **kwargs) -> "Runner":
+        if np.ndim(sim.state.step) == 0:
+            sim = batched(sim)
+        return cls(sim.model, sim.params, sim.state, **kwargs)
+
+    @property
+    def steps(self) -> np.ndarray:
+        return np.asarray(self.state.step)
+
+    def _chunk(self, length: int):
+        start = self.state
+        while True:
+            fn = chunk_fn(self.model, length)
+            t0 = time.perf_counter()
+            out = fn(self.params, start)
+            overflow = bool(np.any(np.asarray(out.contacts.overflow)))
+            self.wall_seconds += time.perf_counter() - t0
+            if not overflow:
+                break
+            # re-run the chunk from its start with larger lists: no contact is lost
+            self.model, start = reallocate(self.model, self.params, start.replace(
+                contacts=start.contacts.replace(max_neighbors=out.contacts.max_neighbors,
+                                                max_cell=out.contacts.max_cell)))
+            self.reallocations += 1
+        self.state = out
+        self._raise_errors()
+
+    def _raise_errors(self):
+        err = np.asarray(self.state.error)
+        if np.any(err != 0):
+            b = int(np.argmax(err != 0))
+            raise SimulationError(
+                int(err[b]), int(np.asarray(self.state.error_step)[b]),
+                int(np.asarray(self.state.error_grain)[b]),
+                float(np.asarray(self.state.error_value)[b]), self.hint,
+                batch_index=b if err.shape[0] > 1 else None)
+
+    def advance(self, n_steps: int) -> SimState:
+        """Integrate exactly ``n_steps`` steps (all scenes)."""
+        last_ckpt = time.perf_counter()
+        done = 0
+        while done < n_steps:
+            length = min(self.chunk_steps, n_steps - done)
+            self._chunk(length)
+            done += length
+            last_ckpt = self._after_chunk(last_ckpt)
+        return self.state
+
+    def run_deposition(self, max_steps: int | None = None) -> SimState:
+        """Run until every scene has relaxed or used its relaxation time."""
+        last_ckpt = time.perf_counter()
+        while not bool(np.all(np.asarray(self.state.feed.done))):
+            if max_steps is not None and int(np.min(self.steps)) >= max_steps:
+                break
+            self._chunk(self.chunk_steps)
+            last_ckpt = self._after_chunk(last_ckpt)
+        return self.state
+
+    def _after_chunk(self, last_ckpt: float) -> float:
+        if self.progress is not None:
+            self.progress(self)
+        now = time.perf_counter()
+        if self.checkpoint is not None and now - last_ckpt >= self.checkpoint_seconds:
+            self.checkpoint(self)
+            return now
+        return last_ckpt
+
+
+def progress_bar(total_grains: int, dt: float, stream=sys.stderr):
+    """A one-line terminal progress display (grains, simulated time, KE, speed)."""
+    t_start = time.perf_counter()
+    first = {}
+
+    def show(runner: Runner):
+        s = runner.state
+        steps = int(np.min(np.asarray(s.step)))
+        first.setdefault("steps", steps)
+        inserted = int(np.sum(np.asarray(s.feed.inserted)))
+        ke = float(np.mean(np.asarray(s.kinetic_energy)))
+        rate = (steps - first["steps"]) / max(time.perf_counter() - t_start, 1e-9)
+        done = int(np.sum(np.asarray(s.feed.done)))
+        n_b = np.asarray(s.step).shape[0]
+        frac = min(1.0, inserted / max(total_grains, 1))
+        bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
+        stream.write(f"\r[{bar}] grains {inserted}/{total_grains}  t={steps * dt:.4f} s  "
+                     f"KE={ke:.3e}  {rate:,.0f} steps/s  done {done}/{n_b}   ")
+        stream.flush()
+
+    return show

@@ -1,0 +1,98 @@
+"""One time step of one scene, and the batched step with a real rebuild branch.
+
+``step`` reads top to bottom: insert -> integrate (forces inside) -> checks ->
+bookkeeping. Neighbour rebuilds are decided outside ``vmap`` in
+``batched_step``: the predicate is reduced over the batch, so ``lax.cond``
+stays a branch instead of turning into a select that rebuilds every step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import deposition, errors, integrators
+from .forces import system_forces
+from .neighbors import build, needs_rebuild
+from .state import Model, Params, SimState
+
+
+def _checks(state: SimState, pair, wall) -> SimState:
+    """Record the first blow-up: non-finite values, deep overlap, crossing cores."""
+    g = state.grains
+    finite = jnp.all(jnp.isfinite(g.position), axis=1) & jnp.all(jnp.isfinite(g.velocity), axis=1)
+    bad_finite = g.active & ~finite
+    overlap = jnp.maximum(jnp.max(pair.overlap, axis=(1, 2), initial=-jnp.inf),
+                          jnp.max(wall.overlap, axis=(1, 2), initial=-jnp.inf))
+    overlap = jnp.where(g.active, overlap, -jnp.inf)
+    crossing = jnp.any(pair.crossing, axis=1) | jnp.any(wall.crossing, axis=1)
+    codes = jnp.array([errors.NON_FINITE, errors.DEEP_OVERLAP, errors.CROSSING], jnp.int32)
+    flags = jnp.stack([bad_finite, overlap > errors.MAX_OVERLAP, crossing & g.active])
+    any_flag = jnp.any(flags, axis=1)
+    kind = jnp.argmax(any_flag)
+    grain = jnp.argmax(flags[kind])
+    value = jnp.where(kind == 1, overlap[grain], 0.0).astype(state.error_value.dtype)
+    new = (state.error == 0) & jnp.any(any_flag)
+    return state.replace(
+        error=jnp.where(new, codes[kind], state.error),
+        error_step=jnp.where(new, state.step, state.error_step),
+        error_grain=jnp.where(new, grain.astype(jnp.int32), state.error_grain),
+        error_value=jnp.where(new, value, state.error_value),
+    )
+
+
+def make_step(model: Model):
+    """``step(params, state) -> state`` for one scene (neighbour list assumed valid)."""
+    advance = integrators.get(model.integrator)
+
+    def step(params: Params, state: SimState) -> SimState:
+        start = state
+        if model.deposition:
+            state = deposition.insert(model, params, state)
+        contacts = state.contacts
+
+        def force_fn(grains):
+            f = system_forces(model, params, grains, contacts)
+            return f.force, f.torque, f
+
+        grains, f = advance(force_fn, params, state.grains)
+        state = state.replace(
+            grains=grains,
+            contacts=contacts.replace(pair_spring=f.pair.spring, wall_spring=f.wall.spring),
+            step=state.step + 1,
+        )
+        state = _checks(state, f.pair, f.wall)
+        state = state.replace(kinetic_energy=deposition.kinetic_energy(state))
+        if model.deposition:
+            state = deposition.progress(params, state)
+            # a finished scene waits, frozen, while the rest of the batch runs on
+            state = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(start.feed.done, old, new), state, start)
+        return state
+
+    return step
+
+
+def make_rebuild(model: Model):
+    def rebuild(params: Params, state: SimState) -> SimState:
+        return state.replace(contacts=build(model, params, state.grains, state.contacts))
+
+    return rebuild
+
+
+def make_batched_step(model: Model):
+    """``batched_step(params, state)`` over a leading batch axis ``B``."""
+    step = jax.vmap(make_step(model))
+    rebuild = jax.vmap(make_rebuild(model))
+
+    def need(params, state):
+        return needs_rebuild(state.grains, state.contacts, params.skin)
+
+    def batched_step(params: Params, state: SimState) -> SimState:
+        # a grain inserted in the last step has its reference endpoints far away,
+        # so it triggers this rebuild before it can touch anything
+        stale = jnp.any(jax.vmap(need)(params, state))
+        state = jax.lax.cond(stale, rebuild, lambda p, s: s, params, state)
+        return step(params, state)
+
+    return batched_step
