@@ -3,8 +3,10 @@
 Grains are written into the next free slot (slots are filled in order) at a
 random free horizontal position of the insertion band, with a random
 orientation in [0, pi) and a random velocity, from a PRNG key folded with the
-step number, so a seed reproduces a run exactly. Room is checked against the
-most recently inserted grains (the only ones that can still be in the band).
+step number, so a seed reproduces a run exactly. Room is checked against every
+active grain: insertion runs only on the steps where some scene of the batch is
+due (a batch-reduced ``lax.cond`` in :mod:`jaxdem.step`), so the check costs
+nothing on the other steps.
 """
 
 from __future__ import annotations
@@ -20,20 +22,29 @@ _SETTLED_SPEED = 0.5  # [sqrt(g w)] grains slower than this define the surface
 
 
 def surface_height(params: Params, state: SimState):
-    """Top of the settled part of the deposit [w] (0 on an empty box)."""
+    """Top of the settled part of the deposit [w] (0 on an empty box).
+
+    Settled grains touch something and move slower than ``0.5 sqrt(g w)``;
+    grains still falling never raise the surface.
+    """
     g = state.grains
     top = g.position[:, 1] + g.half_length * jnp.abs(jnp.sin(g.angle)) + g.radius
     speed2 = jnp.sum(g.velocity**2, axis=1)
-    settled = g.active & (speed2 < (_SETTLED_SPEED**2) * params.gravity)
+    settled = g.active & (state.touching > 0) & (speed2 < (_SETTLED_SPEED**2) * params.gravity)
     return jnp.maximum(jnp.max(jnp.where(settled, top, 0.0)), 0.0)
+
+
+def due(params: Params, state: SimState):
+    """True when the scene should try to insert a grain this step."""
+    return (state.feed.inserted < params.n_target) & (state.step >= state.feed.next_insert)
 
 
 def insert(model: Model, params: Params, state: SimState) -> SimState:
     """Insert one grain if it is time and there is room (a no-op otherwise)."""
     feed, grains = state.feed, state.grains
-    n, m, recent = model.n_slots, model.insert_candidates, model.insert_recent
+    n, m = model.n_slots, model.insert_candidates
     dtype = grains.position.dtype
-    due = (feed.inserted < params.n_target) & (state.step >= feed.next_insert)
+    is_due = due(params, state)
 
     key = jax.random.fold_in(feed.key, state.step)
     k_x, k_angle, k_v = jax.random.split(key, 3)
@@ -49,18 +60,16 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     y = jnp.full((m,), y0, dtype)
     velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
 
-    # room against the most recently inserted grains
-    idx = feed.inserted - 1 - jnp.arange(recent)
-    ok_idx = idx >= 0
-    idx = jnp.clip(idx, 0, n - 1)
-    other = Body(grains.position[idx, 0], grains.position[idx, 1], jnp.cos(grains.angle[idx]),
-                 jnp.sin(grains.angle[idx]), grains.half_length[idx], grains.radius[idx])
+    # room against every active grain
+    other = Body(grains.position[None, :, 0], grains.position[None, :, 1],
+                 jnp.cos(grains.angle)[None, :], jnp.sin(grains.angle)[None, :],
+                 grains.half_length[None, :], grains.radius[None, :])
     cand = Body(x[:, None], y[:, None], jnp.cos(angle)[:, None], jnp.sin(angle)[:, None],
                 jnp.full((m, 1), a, dtype), jnp.full((m, 1), r, dtype))
-    dist = segment_distance(cand, Body(*(f[None, :] for f in other)))
-    clear = jnp.all((dist > r + other.r[None, :] + _ROOM) | ~ok_idx[None, :], axis=1)
+    dist = segment_distance(cand, other)
+    clear = jnp.all((dist > r + grains.radius[None, :] + _ROOM) | ~grains.active[None, :], axis=1)
     choice = jnp.argmax(clear)
-    go = due & jnp.any(clear)
+    go = is_due & jnp.any(clear)
 
     slot = jnp.minimum(feed.inserted, n - 1)
     put = lambda arr, value: arr.at[slot].set(jnp.where(go, value, arr[slot]))  # noqa: E731
@@ -80,7 +89,7 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     if grains.higher is not None:
         grains = grains.replace(higher=put(grains.higher, jnp.zeros((3, 3), dtype)))
     next_insert = jnp.where(go, state.step + params.feed_interval,
-                            jnp.where(due, state.step + 1, feed.next_insert))
+                            jnp.where(is_due, state.step + 1, feed.next_insert))
     feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert)
     return state.replace(grains=grains, feed=feed)
 

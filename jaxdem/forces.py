@@ -3,9 +3,10 @@
 the whole system.
 
 Layout is structure of arrays: neighbour pairs are ``(N, K)`` arrays of
-coordinates gathered from the list, each with 4 contact slots, so ``(N, K, 4)``;
-walls are ``(N, n_w, 4)``. The list is full (each pair in both rows), so the
-force on grain i is a sum over its own row and no scatter is needed.
+coordinates gathered from the list, each with 4 contact slots, so ``(N, K, 4)``.
+Walls are list entries like grains (infinite mass, zero velocity). The list is
+full (each pair in both rows), so the force on grain i is a sum over its own
+row and no scatter is needed.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 
 from .contact import cohesion_share, hertz_normal_force, tangential_force
 from .geometry import Body, pair_weights, segments_cross, slot_geometry
-from .neighbors import grain_bodies
+from .neighbors import all_bodies
 from .state import Contacts, Grains, Model, Params
 
 
@@ -36,8 +37,8 @@ class ContactForces(NamedTuple):
 class SystemForces(NamedTuple):
     force: jnp.ndarray  # (N, 2) total force incl. gravity [kg w/s^2]
     torque: jnp.ndarray  # (N,) [kg w^2/s^2]
-    pair: ContactForces
-    wall: ContactForces
+    touching: jnp.ndarray  # (N,) int32, bodies (grains and walls) in contact with i
+    contacts: ContactForces  # per list entry and slot, (N, K, 4)
 
 
 def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff,
@@ -84,35 +85,61 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     return ContactForces(fx, fy, g.px, g.py, touching, overlap, spring, crossing)
 
 
-def contact_forces(model: Model, params: Params, grains: Grains, contacts: Contacts):
-    """Per-slot forces from neighbours and walls, with updated springs."""
+def _body_arrays(model: Model, params: Params, grains: Grains):
+    """Bodies, velocities, inverse masses and cohesion flags of grains then walls."""
+    dtype = grains.position.dtype
+    nw = model.n_walls
+    bodies = all_bodies(grains, params)
+    zeros = jnp.zeros((nw,), dtype)
+    vel = (jnp.concatenate([grains.velocity[:, 0], zeros]),
+           jnp.concatenate([grains.velocity[:, 1], zeros]),
+           jnp.concatenate([grains.angular_velocity, zeros]))
+    inv_mass = jnp.concatenate([1.0 / grains.mass, zeros])  # walls: infinite mass
+    mass = jnp.concatenate([grains.mass, jnp.full((nw,), jnp.inf, dtype)])
+    cohesive = jnp.concatenate([jnp.ones_like(grains.mass), params.wall_cohesion.astype(dtype)])
+    return bodies, vel, inv_mass, mass, cohesive
+
+
+def _forces_against(model: Model, params: Params, grains: Grains, other, spring):
+    """Slot forces on every grain from the bodies ``other`` (N, M) indexes (walls included)."""
     n = model.n_slots
-    bodies = grain_bodies(grains)
-    vel = (grains.velocity[:, 0], grains.velocity[:, 1], grains.angular_velocity)
-    mass = grains.mass
-
-    nbr = contacts.neighbors
-    valid = (nbr < n) & grains.active[:, None]
-    j = jnp.minimum(nbr, n - 1)
-    bi = Body(*(f[:, None] for f in bodies))
+    empty = n + model.n_walls
+    bodies, vel, inv_mass, mass, cohesive = _body_arrays(model, params, grains)
+    valid = (other < empty) & grains.active[:, None]
+    j = jnp.minimum(other, empty - 1)
+    bi = Body(*(f[:n, None] for f in bodies))
     bj = Body(*(f[j] for f in bodies))
-    vi = tuple(v[:, None] for v in vel)
+    vi = tuple(v[:n, None] for v in vel)
     vj = tuple(v[j] for v in vel)
-    mi, mj = mass[:, None], mass[j]
-    m_eff = mi * mj / (mi + mj)
-    # F_c = Bo_g g m_pair with m_pair = 2 m_eff (= m for equal grains)
-    f_c = params.cohesion_acceleration * 2.0 * m_eff
-    pair = _slot_forces(model, params, bi, bj, vi, vj, m_eff, f_c,
-                        contacts.pair_spring, valid)
+    m_eff = 1.0 / (inv_mass[:n, None] + inv_mass[j])
+    # F_c = Bo_g g m with m the lighter body's mass (the grain's, against a wall)
+    f_c = params.cohesion_acceleration * jnp.minimum(mass[:n, None], mass[j]) * cohesive[j]
+    return _slot_forces(model, params, bi, bj, vi, vj, m_eff, f_c, spring, valid)
 
-    bw = Body(params.wall_x[None, :], params.wall_y[None, :], params.wall_ux[None, :],
-              params.wall_uy[None, :], params.wall_a[None, :], params.wall_r[None, :])
-    zero = jnp.zeros((1, model.n_walls), grains.velocity.dtype)
-    m_wall = jnp.broadcast_to(mi, (n, model.n_walls))
-    f_cw = params.cohesion_acceleration * m_wall * params.wall_cohesion[None, :]
-    valid_w = jnp.broadcast_to(grains.active[:, None], (n, model.n_walls))
-    wall = _slot_forces(model, params, bi, bw, vi, (zero, zero, zero), m_wall, f_cw,
-                        contacts.wall_spring, valid_w)
+
+def list_forces(model: Model, params: Params, grains: Grains, contacts: Contacts) -> ContactForces:
+    """Slot forces over the neighbour list (grains and walls), ``(N, K, 4)``."""
+    return _forces_against(model, params, grains, contacts.neighbors, contacts.pair_spring)
+
+
+def contact_forces(model: Model, params: Params, grains: Grains, contacts: Contacts):
+    """Per-slot forces split into grain pairs ``(N, K, 4)`` and walls ``(N, n_w, 4)``.
+
+    For measurements: the same physics as :func:`list_forces` (the springs of wall
+    contacts are read from the list), with wall slots zeroed in ``pair`` and
+    every wall listed densely in ``wall`` (wall ``w`` at index ``w``).
+    """
+    n, nw = model.n_slots, model.n_walls
+    pair = list_forces(model, params, grains, contacts)
+    is_grain = (contacts.neighbors < n)[..., None]
+    pair = pair._replace(
+        fx=jnp.where(is_grain, pair.fx, 0.0), fy=jnp.where(is_grain, pair.fy, 0.0),
+        touching=pair.touching & is_grain, overlap=jnp.where(is_grain, pair.overlap, -jnp.inf),
+        crossing=pair.crossing & is_grain[..., 0])
+    walls = jnp.broadcast_to(n + jnp.arange(nw, dtype=jnp.int32), (n, nw))
+    match = (contacts.neighbors[:, None, :] == walls[:, :, None]).astype(contacts.pair_spring.dtype)
+    spring = jnp.einsum("iwk,iks->iws", match, contacts.pair_spring)
+    wall = _forces_against(model, params, grains, walls, spring)
     return pair, wall
 
 
@@ -123,14 +150,14 @@ def _moment(c: ContactForces, x, y):
 
 def system_forces(model: Model, params: Params, grains: Grains, contacts: Contacts) -> SystemForces:
     """Total force (gravity included) and torque on every slot; zero where inactive."""
-    pair, wall = contact_forces(model, params, grains, contacts)
-    fx = jnp.sum(pair.fx, axis=(1, 2)) + jnp.sum(wall.fx, axis=(1, 2))
-    fy = jnp.sum(pair.fy, axis=(1, 2)) + jnp.sum(wall.fy, axis=(1, 2))
+    c = list_forces(model, params, grains, contacts)
+    fx = jnp.sum(c.fx, axis=(1, 2))
+    fy = jnp.sum(c.fy, axis=(1, 2))
     if model.gravity:
         fy = fy - grains.mass * params.gravity
-    x, y = grains.position[:, 0], grains.position[:, 1]
-    torque = _moment(pair, x, y) + _moment(wall, x, y)
+    torque = _moment(c, grains.position[:, 0], grains.position[:, 1])
     active = grains.active
     force = jnp.where(active[:, None], jnp.stack([fx, fy], axis=-1), 0.0)
     torque = jnp.where(active, torque, 0.0)
-    return SystemForces(force, torque, pair, wall)
+    touching = jnp.sum(jnp.any(c.touching, axis=-1), axis=1).astype(jnp.int32)
+    return SystemForces(force, torque, jnp.where(active, touching, 0), c)

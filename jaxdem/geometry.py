@@ -140,13 +140,26 @@ def segments_cross(bi: Body, bj: Body):
     return (s1 < 0) & (s2 < 0) & (bi.a > 0) & (bj.a > 0)
 
 
+TIE_WIDTH = 0.1  # relative overlap difference over which "weaker" ramps from 0 to 1
+
+
 def pair_weights(g: SlotGeometry, reach, lobe_length):
     """Weight of each slot so that coincident slots of one pair count once.
 
-    Two engaged slots closer than ``lobe_length`` describe one overlap lobe: the
-    one with the smaller overlap is scaled by ``separation / lobe_length``.
-    This keeps the total force continuous as a support point of a rod lying on
-    a rod runs into the other (the overlap interval shrinks to nothing).
+    A slot where a vertex of i touches j and a slot where a vertex of j touches
+    i can describe one overlap lobe (as a support point of a rod lying on a rod
+    runs into the other, the overlap interval shrinking to nothing). For each
+    such cross pair (slots 0/1 against 2/3; two vertices of one rod are always
+    distinct points) the weaker slot is scaled by ``s = (separation /
+    lobe_length)^2`` clipped to 1, which keeps the total force continuous.
+
+    "Weaker" is a ramp, not a comparison: with ``x = (delta_m - delta_k) /
+    (TIE_WIDTH max(|delta_k|, |delta_m|))`` slot ``k`` is scaled by
+    ``1 - (1 - s) h``, ``h = clip(1/2 + x/2, 0, 1)`` (and slot ``m`` by
+    ``1 - (1 - s)(1 - h)``). So a clearly weaker slot gets ``s``, a clearly
+    stronger one 1, and two equal ones ``(1 + s) / 2`` each: the split is
+    symmetric (no torque from round-off on stacked rods) and force and torque
+    stay continuous as the overlaps of the two supports cross.
 
     Args:
         g: slot geometry, fields ``batch + (4,)``.
@@ -156,17 +169,17 @@ def pair_weights(g: SlotGeometry, reach, lobe_length):
         weights in [0, 1], ``batch + (4,)``.
     """
     engaged = g.live & (g.overlap > -reach)
-    weights = []
-    for k in range(N_SLOTS):
-        w = jnp.ones_like(g.overlap[..., k])
-        for m in range(N_SLOTS):
-            if m == k:
-                continue
+    inv_lobe2 = 1.0 / (lobe_length * lobe_length)
+    w = [jnp.ones_like(g.overlap[..., 0]) for _ in range(N_SLOTS)]
+    for k in (0, 1):
+        for m in (2, 3):
             dx, dy = g.px[..., k] - g.px[..., m], g.py[..., k] - g.py[..., m]
-            sep2 = dx * dx + dy * dy
-            sep = jnp.where(sep2 > 0, jnp.sqrt(jnp.where(sep2 > 0, sep2, 1.0)), 0.0)
-            s = jnp.clip(sep / lobe_length, 0.0, 1.0)
-            weaker = engaged[..., m] & (g.overlap[..., m] > g.overlap[..., k])
-            w = w * jnp.where(weaker, s, 1.0)
-        weights.append(w)
-    return jnp.stack(weights, axis=-1)
+            s = jnp.minimum((dx * dx + dy * dy) * inv_lobe2, 1.0)
+            dk, dm = g.overlap[..., k], g.overlap[..., m]
+            scale = TIE_WIDTH * jnp.maximum(jnp.abs(dk), jnp.abs(dm))
+            scale = jnp.where(scale > 0, scale, 1.0)
+            m_stronger = jnp.clip(0.5 + 0.5 * (dm - dk) / scale, 0.0, 1.0)
+            both = engaged[..., k] & engaged[..., m]
+            w[k] = w[k] * jnp.where(both, 1.0 - (1.0 - s) * m_stronger, 1.0)
+            w[m] = w[m] * jnp.where(both, 1.0 - (1.0 - s) * (1.0 - m_stronger), 1.0)
+    return jnp.stack(w, axis=-1)

@@ -13,6 +13,7 @@ also turns the rod, so the effective mass of a contact is the reduced mass
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import NamedTuple, Sequence
@@ -192,6 +193,7 @@ def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
     return SimState(
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
         step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),
+        touching=jnp.zeros((model.n_slots,), jnp.int32),
         error=jnp.array(0, jnp.int32), error_step=jnp.array(-1, jnp.int32),
         error_grain=jnp.array(-1, jnp.int32), error_value=jnp.asarray(0.0, dtype),
     )
@@ -278,8 +280,9 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     if scene.integrator == "gear":
         grains = integrators.gear_init(grains)
     state = _initial_state(model, grains, scene.seed, dtype)
-    state = state.replace(contacts=build(model, params, grains, state.contacts))
-    return Simulation(model, params, with_accelerations(model, params, state))
+    # compiled: op-by-op dispatch of these two costs ~20 s per new grain count
+    state = state.replace(contacts=_build_jit(model, params, grains, state.contacts))
+    return Simulation(model, params, _with_accelerations_jit(model, params, state))
 
 
 def with_accelerations(model: Model, params: Params, state: SimState) -> SimState:
@@ -291,3 +294,7 @@ def with_accelerations(model: Model, params: Params, state: SimState) -> SimStat
     acc = jnp.where(act[:, None], f.force / g.mass[:, None], 0.0)
     ang = jnp.where(act, f.torque / g.inertia, 0.0)
     return state.replace(grains=g.replace(acceleration=acc, angular_acceleration=ang))
+
+
+_build_jit = jax.jit(build, static_argnums=0)
+_with_accelerations_jit = jax.jit(with_accelerations, static_argnums=0)

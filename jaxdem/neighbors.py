@@ -2,7 +2,9 @@
 
 A pair ``(i, j)`` is listed (in both rows: the list is full, so forces need no
 scatter) when the distance between the two core segments is below
-``R_i + R_j + skin``. The list stays valid while every core endpoint has moved
+``R_i + R_j + skin``. Walls are bodies ``N .. N + n_w - 1`` of the same list, so
+a grain pays for a wall only while it is near it; empty entries hold the
+sentinel ``N + n_w``. The list stays valid while every core endpoint has moved
 less than ``skin / 2`` since the build: every point of a segment is a convex
 combination of its endpoints, so no segment distance can then have shrunk by
 more than ``skin``.
@@ -31,6 +33,17 @@ def grain_bodies(grains: Grains) -> Body:
     )
 
 
+def wall_bodies(params: Params) -> Body:
+    return Body(params.wall_x, params.wall_y, params.wall_ux, params.wall_uy, params.wall_a,
+                params.wall_r)
+
+
+def all_bodies(grains: Grains, params: Params) -> Body:
+    """Grains then walls, shape (N + n_w,) per field: what list indices refer to."""
+    g, w = grain_bodies(grains), wall_bodies(params)
+    return Body(*(jnp.concatenate([a, b.astype(a.dtype)]) for a, b in zip(g, w)))
+
+
 def core_ends(grains: Grains):
     """Core endpoints ``(x0, y0, x1, y1)`` per grain, shape (N, 4) [w]."""
     c, s = jnp.cos(grains.angle), jnp.sin(grains.angle)
@@ -39,12 +52,15 @@ def core_ends(grains: Grains):
     return jnp.stack([x - a * c, y - a * s, x + a * c, y + a * s], axis=-1)
 
 
+def sentinel(model: Model) -> int:
+    return model.n_slots + model.n_walls
+
+
 def empty_contacts(model: Model, dtype) -> Contacts:
-    n, k, nw = model.n_slots, model.capacity, model.n_walls
+    n, k = model.n_slots, model.capacity
     return Contacts(
-        neighbors=jnp.full((n, k), n, jnp.int32),
+        neighbors=jnp.full((n, k), sentinel(model), jnp.int32),
         pair_spring=jnp.zeros((n, k, N_SLOTS), dtype),
-        wall_spring=jnp.zeros((n, nw, N_SLOTS), dtype),
         reference_ends=jnp.full((n, 4), _FAR, dtype),
         overflow=jnp.array(False),
         max_neighbors=jnp.array(0, jnp.int32),
@@ -80,7 +96,8 @@ def _cell_table(model: Model, cell_id, n_cells):
 
 def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contacts:
     """Rebuild the list from the grid and carry springs over by neighbour identity."""
-    n, k = model.n_slots, model.capacity
+    n, k, nw = model.n_slots, model.capacity, model.n_walls
+    empty = sentinel(model)
     nx, ny = model.grid_shape
     n_cells = nx * ny
     x, y = grains.position[:, 0], grains.position[:, 1]
@@ -95,25 +112,28 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
     ncy = cy[:, None] + offsets[None, :, 1]
     inside = (ncx >= 0) & (ncx < nx) & (ncy >= 0) & (ncy < ny)
     neighbour_cells = jnp.where(inside, ncy * nx + ncx, n_cells)  # (N, 9)
-    candidates = table[neighbour_cells].reshape(n, -1)  # (N, 9C)
+    candidates = table[neighbour_cells].reshape(n, -1)  # (N, 9C), N where empty
+    candidates = jnp.where(candidates < n, candidates, empty)
+    walls = jnp.broadcast_to(n + jnp.arange(nw, dtype=jnp.int32), (n, nw))
+    candidates = jnp.concatenate([candidates, walls], axis=1)
 
-    bodies = grain_bodies(grains)
-    safe = jnp.minimum(candidates, n - 1)
+    bodies = all_bodies(grains, params)
+    safe = jnp.minimum(candidates, n + nw - 1)
     bj = Body(*(f[safe] for f in bodies))
-    bi = Body(*(f[:, None] for f in bodies))
+    bi = Body(*(f[:n, None] for f in bodies))
     dist = segment_distance(bi, bj)
-    cutoff = grains.radius[:, None] + grains.radius[safe] + params.skin
-    keep = (candidates < n) & (candidates != jnp.arange(n)[:, None]) & (dist < cutoff)
+    cutoff = grains.radius[:, None] + bodies.r[safe] + params.skin
+    keep = (candidates < empty) & (candidates != jnp.arange(n)[:, None]) & (dist < cutoff)
     keep = keep & grains.active[:, None]
     count = jnp.sum(keep, axis=1)
     column = jnp.cumsum(keep, axis=1) - 1
     column = jnp.where(keep & (column < k), column, k)
     rows = jnp.broadcast_to(jnp.arange(n)[:, None], column.shape)
-    neighbors = jnp.full((n, k + 1), n, jnp.int32)
+    neighbors = jnp.full((n, k + 1), empty, jnp.int32)
     neighbors = neighbors.at[rows, column].set(candidates.astype(jnp.int32), mode="drop")[:, :k]
 
     # springs follow the neighbour, not the list slot
-    same = (old.neighbors[:, None, :] == neighbors[:, :, None]) & (neighbors[:, :, None] < n)
+    same = (old.neighbors[:, None, :] == neighbors[:, :, None]) & (neighbors[:, :, None] < empty)
     pair_spring = jnp.einsum("ikl,ils->iks", same.astype(old.pair_spring.dtype), old.pair_spring)
 
     max_count = jnp.max(count)
@@ -121,7 +141,6 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
     return Contacts(
         neighbors=neighbors,
         pair_spring=pair_spring,
-        wall_spring=old.wall_spring,
         reference_ends=core_ends(grains),
         overflow=overflow,
         max_neighbors=jnp.maximum(old.max_neighbors, max_count.astype(jnp.int32)),

@@ -101,9 +101,8 @@ class Grains:
 class Contacts:
     """Neighbour list and contact history."""
 
-    neighbors: jnp.ndarray  # (N, K) int32, slot index of neighbour j, N where empty
-    pair_spring: jnp.ndarray  # (N, K, 4) tangential spring xi per slot [w]
-    wall_spring: jnp.ndarray  # (N, n_w, 4) [w]
+    neighbors: jnp.ndarray  # (N, K) int32: grain j < N, wall N + w, N + n_w where empty
+    pair_spring: jnp.ndarray  # (N, K, 4) tangential spring xi per contact slot [w]
     reference_ends: jnp.ndarray  # (N, 4) core endpoints at the last build [w]
     overflow: jnp.ndarray  # bool, some list or cell overflowed since the last check
     max_neighbors: jnp.ndarray  # int32, largest neighbour count seen
@@ -132,6 +131,7 @@ class SimState:
     feed: Feed
     step: jnp.ndarray  # int32, steps integrated
     kinetic_energy: jnp.ndarray  # mean kinetic energy per active grain [kg w^2/s^2]
+    touching: jnp.ndarray  # (N,) int32, bodies in contact with each grain after the step
     error: jnp.ndarray  # int32 error code (jaxdem.errors), 0 = fine
     error_step: jnp.ndarray  # int32
     error_grain: jnp.ndarray  # int32

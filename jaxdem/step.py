@@ -1,9 +1,10 @@
 """One time step of one scene, and the batched step with a real rebuild branch.
 
-``step`` reads top to bottom: insert -> integrate (forces inside) -> checks ->
-bookkeeping. Neighbour rebuilds are decided outside ``vmap`` in
-``batched_step``: the predicate is reduced over the batch, so ``lax.cond``
-stays a branch instead of turning into a select that rebuilds every step.
+``step`` reads top to bottom: integrate (forces inside) -> checks -> bookkeeping.
+``batched_step`` wraps it: insert grains -> rebuild lists -> step. Insertion and
+rebuilds are decided outside ``vmap`` on predicates reduced over the batch, so
+``lax.cond`` stays a branch instead of turning into a select that runs the
+expensive side every step for every scene.
 """
 
 from __future__ import annotations
@@ -17,15 +18,14 @@ from .neighbors import build, needs_rebuild
 from .state import Model, Params, SimState
 
 
-def _checks(state: SimState, pair, wall) -> SimState:
+def _checks(state: SimState, c) -> SimState:
     """Record the first blow-up: non-finite values, deep overlap, crossing cores."""
     g = state.grains
     finite = jnp.all(jnp.isfinite(g.position), axis=1) & jnp.all(jnp.isfinite(g.velocity), axis=1)
     bad_finite = g.active & ~finite
-    overlap = jnp.maximum(jnp.max(pair.overlap, axis=(1, 2), initial=-jnp.inf),
-                          jnp.max(wall.overlap, axis=(1, 2), initial=-jnp.inf))
+    overlap = jnp.max(c.overlap, axis=(1, 2), initial=-jnp.inf)
     overlap = jnp.where(g.active, overlap, -jnp.inf)
-    crossing = jnp.any(pair.crossing, axis=1) | jnp.any(wall.crossing, axis=1)
+    crossing = jnp.any(c.crossing, axis=1)
     codes = jnp.array([errors.NON_FINITE, errors.DEEP_OVERLAP, errors.CROSSING], jnp.int32)
     flags = jnp.stack([bad_finite, overlap > errors.MAX_OVERLAP, crossing & g.active])
     any_flag = jnp.any(flags, axis=1)
@@ -47,8 +47,6 @@ def make_step(model: Model):
 
     def step(params: Params, state: SimState) -> SimState:
         start = state
-        if model.deposition:
-            state = deposition.insert(model, params, state)
         contacts = state.contacts
 
         def force_fn(grains):
@@ -58,10 +56,11 @@ def make_step(model: Model):
         grains, f = advance(force_fn, params, state.grains)
         state = state.replace(
             grains=grains,
-            contacts=contacts.replace(pair_spring=f.pair.spring, wall_spring=f.wall.spring),
+            contacts=contacts.replace(pair_spring=f.contacts.spring),
             step=state.step + 1,
+            touching=f.touching,
         )
-        state = _checks(state, f.pair, f.wall)
+        state = _checks(state, f.contacts)
         state = state.replace(kinetic_energy=deposition.kinetic_energy(state))
         if model.deposition:
             state = deposition.progress(params, state)
@@ -84,15 +83,20 @@ def make_batched_step(model: Model):
     """``batched_step(params, state)`` over a leading batch axis ``B``."""
     step = jax.vmap(make_step(model))
     rebuild = jax.vmap(make_rebuild(model))
+    insert = jax.vmap(lambda p, s: deposition.insert(model, p, s))
+    keep = lambda p, s: s  # noqa: E731
 
     def need(params, state):
         return needs_rebuild(state.grains, state.contacts, params.skin)
 
     def batched_step(params: Params, state: SimState) -> SimState:
-        # a grain inserted in the last step has its reference endpoints far away,
-        # so it triggers this rebuild before it can touch anything
+        if model.deposition:
+            due = jnp.any(jax.vmap(deposition.due)(params, state))
+            state = jax.lax.cond(due, insert, keep, params, state)
+        # a grain just inserted has its reference endpoints far away, so it
+        # triggers this rebuild before it can touch anything
         stale = jnp.any(jax.vmap(need)(params, state))
-        state = jax.lax.cond(stale, rebuild, lambda p, s: s, params, state)
+        state = jax.lax.cond(stale, rebuild, keep, params, state)
         return step(params, state)
 
     return batched_step

@@ -1,0 +1,240 @@
+"""Checkpoints of a running batch: save, check against a configuration, resume.
+
+A checkpoint is an ``.npz`` file (written atomically: temporary file, fsync,
+rename) holding every leaf of the batched ``params`` and ``state`` pytrees as a
+numpy array (named by field path, e.g. ``state.grains.position``), and a JSON
+``meta`` entry with the static :class:`~jaxdem.state.Model` fields (capacities
+grown during the run included), the configuration text, its SHA-256 hash, the
+wall time integrated so far and the jaxdem version.
+
+Bit-for-bit resumption: the runner checkpoints only at chunk boundaries and
+``run_deposition`` advances in whole chunks of ``chunk_steps`` from wherever the
+state stands, so a resumed run re-enters the same chunk sequence with the same
+model; the PRNG key is in the state and insertion folds in the step number, so
+nothing else carries randomness. The configuration hash covers every scene
+field except the host-only :data:`HOST_ONLY` (checkpoint timing), so changing
+how often a resumed run checkpoints is allowed, anything else is refused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import os
+import typing
+import warnings
+from typing import Optional
+
+import numpy as np
+
+from .io import atomic_path
+from .scene import ConfigError, Scene, dump_toml
+
+FORMAT = "jaxdem-checkpoint-1"
+HOST_ONLY = ("checkpoint_seconds",)  # scene fields that cannot change the trajectory
+SUFFIX = ".ckpt"
+
+
+def checkpoint_path(out: str) -> str:
+    """The checkpoint kept next to the result file ``out``: ``out + '.ckpt'``."""
+    return str(out) + SUFFIX
+
+
+def config_text(config) -> str:
+    """Canonical configuration text: a Scene without :data:`HOST_ONLY` fields, or the text."""
+    if isinstance(config, Scene):
+        data = dataclasses.asdict(config)
+        for name in HOST_ONLY:
+            data.pop(name, None)
+        return dump_toml(data)
+    return str(config)
+
+
+def config_hash(config) -> str:
+    """SHA-256 (hex) of :func:`config_text`."""
+    return hashlib.sha256(config_text(config).encode()).hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class Header:
+    """What a checkpoint says about itself (read without loading the arrays)."""
+
+    path: str
+    config: str  # canonical configuration text
+    config_hash: str
+    model: object  # jaxdem.state.Model
+    steps: tuple  # (B,) steps integrated
+    wall_seconds: float  # [s] integrated so far
+    reallocations: int
+    jaxdem_version: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    header: Header
+    params: object  # jaxdem.state.Params, leading axis B
+    state: object  # jaxdem.state.SimState, leading axis B
+
+    @property
+    def model(self):
+        return self.header.model
+
+
+# ---- pytree <-> named arrays ---------------------------------------------------------
+
+
+def _flatten(obj, prefix: str, arrays: dict):
+    for f in dataclasses.fields(obj):
+        value, key = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(value):
+            _flatten(value, key + ".", arrays)
+        elif value is not None:
+            arrays[key] = np.asarray(value)
+
+
+def _build(cls, prefix: str, arrays: dict, used: set):
+    import jax.numpy as jnp
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        key, hint = prefix + f.name, hints[f.name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            kwargs[f.name] = _build(hint, key + ".", arrays, used)
+        elif key in arrays:
+            kwargs[f.name] = jnp.asarray(arrays[key])
+            used.add(key)
+        elif f.default is None:
+            kwargs[f.name] = None
+        else:
+            raise ConfigError(f"checkpoint: leaf '{key}' is missing (written by another version?)")
+    return cls(**kwargs)
+
+
+# ---- save / read / load --------------------------------------------------------------
+
+
+def save(path: str, runner, config) -> None:
+    """Write the runner's whole batched state atomically to ``path``.
+
+    Args:
+        path: checkpoint file (``.npz`` content, any name).
+        runner: a :class:`~jaxdem.runner.Runner` at a chunk boundary.
+        config: the :class:`Scene` (or the sweep's TOML text) the run was made from.
+    """
+    arrays = {}
+    _flatten(runner.params, "params.", arrays)
+    _flatten(runner.state, "state.", arrays)
+    from . import __version__
+
+    meta = {
+        "format": FORMAT, "config": config_text(config), "config_hash": config_hash(config),
+        "model": dataclasses.asdict(runner.model), "wall_seconds": float(runner.wall_seconds),
+        "reallocations": int(getattr(runner, "reallocations", 0)), "jaxdem_version": __version__,
+        "steps": np.asarray(runner.state.step).reshape(-1).tolist(),
+    }
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
+
+
+def _model_from(fields: dict):
+    from .state import Model
+
+    known = {f.name for f in dataclasses.fields(Model)}
+    unknown = set(fields) - known
+    if unknown:
+        raise ConfigError(f"checkpoint: unknown model field '{sorted(unknown)[0]}'")
+    return Model(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+
+def _read_meta(path: str) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["meta"]))
+    except FileNotFoundError:
+        raise ConfigError(f"resume: no checkpoint at {path}") from None
+    except Exception as exc:  # a zip or JSON error: not a usable checkpoint
+        raise ConfigError(f"resume: cannot read checkpoint {path}: {exc}") from None
+    if meta.get("format") != FORMAT:
+        raise ConfigError(f"resume: {path} is not a {FORMAT} file")
+    return meta
+
+
+def read_header(path: str) -> Header:
+    """Read a checkpoint's metadata only (no arrays, no jax work)."""
+    meta = _read_meta(path)
+    return Header(path=str(path), config=meta["config"], config_hash=meta["config_hash"],
+                  model=_model_from(meta["model"]), steps=tuple(meta["steps"]),
+                  wall_seconds=float(meta["wall_seconds"]),
+                  reallocations=int(meta["reallocations"]),
+                  jaxdem_version=meta["jaxdem_version"])
+
+
+def _difference(stored: str, config) -> str:
+    """Name the first field that differs, when both sides are scenes."""
+    if isinstance(config, Scene):
+        try:
+            old = Scene.from_toml(stored)
+        except ConfigError:
+            return "it is not a single-scene checkpoint"
+        for f in dataclasses.fields(Scene):
+            if f.name in HOST_ONLY:
+                continue
+            a, b = getattr(old, f.name), getattr(config, f.name)
+            if a != b:
+                return f"{f.name} is {a!r} there, {b!r} here"
+    return "the configuration hash differs"
+
+
+def check_config(path: str, config) -> Header:
+    """The checkpoint's header, or :class:`ConfigError` (one line) if it was made
+    from another configuration than ``config`` (a Scene or TOML text)."""
+    header = read_header(path)
+    if header.config_hash != config_hash(config):
+        raise ConfigError(f"resume: {path} was written for another configuration: "
+                          f"{_difference(header.config, config)}")
+    from . import __version__
+
+    if header.jaxdem_version != __version__:
+        warnings.warn(f"resume: {path} was written by jaxdem {header.jaxdem_version}, this is "
+                      f"{__version__}; the resumed run may not match bit for bit", RuntimeWarning,
+                      stacklevel=2)
+    return header
+
+
+def load(path: str, config=None) -> Checkpoint:
+    """Load a checkpoint (checked against ``config`` when given) as jax arrays."""
+    header = check_config(path, config) if config is not None else read_header(path)
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files if k != "meta"}
+    if any(a.dtype == np.float64 for a in arrays.values()):
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    from .state import Params, SimState
+
+    used: set = set()
+    params = _build(Params, "params.", arrays, used)
+    state = _build(SimState, "state.", arrays, used)
+    extra = sorted(set(arrays) - used)
+    if extra:
+        raise ConfigError(f"checkpoint: unexpected leaf '{extra[0]}' (written by another version?)")
+    return Checkpoint(header, params, state)
+
+
+def restore(ckpt: Checkpoint, **runner_kwargs):
+    """A :class:`~jaxdem.runner.Runner` continuing from ``ckpt`` (same chunk sequence)."""
+    from .runner import Runner
+
+    return Runner(ckpt.model, ckpt.params, ckpt.state, wall_seconds=ckpt.header.wall_seconds,
+                  reallocations=ckpt.header.reallocations, **runner_kwargs)
+
+
+def maybe_remove(path: Optional[str]):
+    """Delete a checkpoint that is no longer needed (missing is fine)."""
+    if path:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)

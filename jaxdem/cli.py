@@ -1,0 +1,354 @@
+"""The ``jaxdem`` command line: ``deposit``, ``plot``, ``sweep``, ``calibrate``.
+
+``jaxdem deposit --aspect D --bond BO --particles N --seed S --out FILE`` runs one
+deposition and writes FILE (HDF5, SPEC 5). Every :class:`~jaxdem.scene.Scene`
+field has an option (``--k-n``, ``--mu``, ``--dtype``, ...), ``--config
+scene.toml`` reads a scene (options override it), ``--resume`` continues from
+the checkpoint ``FILE.ckpt``. Bad input is refused before anything is compiled:
+one line on stderr naming the field, exit status 2, nothing written.
+
+Exit status: 0 done, 1 the run failed (blow-up, measurement error), 2 bad input,
+130 interrupted (a checkpoint is saved; continue with ``--resume``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import importlib.util
+import os
+import re
+import signal
+import sys
+import time
+import types
+
+from .scene import ConfigError, Scene, coerce_fields
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ALIASES = {"aspect_ratio": "--aspect", "bond_number": "--bond", "n_grains": "--particles"}
+DISPATCHED = {"sweep": "jaxdem.sweep", "calibrate": "jaxdem.calibrate"}
+
+
+class UsageError(Exception):
+    """Bad command-line input (exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage block
+        raise UsageError(message)
+
+
+class _Terminated(Exception):
+    """SIGTERM, handled like Ctrl-C."""
+
+
+def _field_help() -> dict:
+    """``name: description`` lines of the Scene docstring."""
+    out = {}
+    for line in (Scene.__doc__ or "").splitlines():
+        m = re.match(r"\s+(\w+): (.*)", line)
+        if m and m.group(1) in {f.name for f in dataclasses.fields(Scene)}:
+            out[m.group(1)] = m.group(2).replace("%", "%%")
+    return out
+
+
+def _add_scene_options(parser: argparse.ArgumentParser):
+    group = parser.add_argument_group(
+        "scene", "every Scene field (SI units; [w] = grain widths); overrides --config")
+    helps = _field_help()
+    for f in dataclasses.fields(Scene):
+        flags = ([ALIASES[f.name]] if f.name in ALIASES else []) + ["--" + f.name.replace("_", "-")]
+        text = f"{helps.get(f.name, f.name)} (default {f.default!r})"
+        if str(f.type) == "bool":
+            group.add_argument(*flags, dest=f.name, default=None, help=text,
+                               action=argparse.BooleanOptionalAction)
+        else:
+            group.add_argument(*flags, dest=f.name, default=None, help=text,
+                               metavar=str(f.type).upper())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="jaxdem", description="Packings of cohesive elongated grains (2D DEM).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    dep = sub.add_parser("deposit", help="run one deposition and write an HDF5 result")
+    dep.add_argument("--out", required=True, help="result file (HDF5)")
+    dep.add_argument("--config", help="scene TOML file (flat table of Scene fields)")
+    dep.add_argument("--resume", action="store_true",
+                     help="continue from the checkpoint OUT.ckpt (same configuration)")
+    dep.add_argument("--keep-checkpoint", action="store_true",
+                     help="keep OUT.ckpt with the final state instead of deleting it")
+    dep.add_argument("--snapshot", metavar="PNG", help="also draw the final packing")
+    dep.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    dep.add_argument("--no-measure", action="store_true",
+                     help="skip the measurements (the result has no measure group)")
+    _add_scene_options(dep)
+
+    plot = sub.add_parser("plot", help="draw the paper's figures from a result file")
+    plot.add_argument("file", help="result file (HDF5)")
+    plot.add_argument("--out", required=True, help="directory for the PNG files")
+    for name, module in DISPATCHED.items():
+        sub.add_parser(name, help=f"handled by {module}.main (run 'jaxdem {name} --help')",
+                       add_help=False)
+    return parser
+
+
+# ---- input checks (no jax work) ------------------------------------------------------
+
+
+def _parse_value(field, raw):
+    if isinstance(raw, bool) or str(field.type) == "str":
+        return raw
+    flag = ALIASES.get(field.name, "--" + field.name.replace("_", "-"))
+    try:
+        value = float(raw)
+        if str(field.type) == "int":
+            value = int(raw) if re.fullmatch(r"[+-]?\d+", raw.strip()) else value
+    except ValueError:
+        kind = "an integer" if str(field.type) == "int" else "a number"
+        raise ConfigError(f"{field.name} ({flag}): expected {kind}, got {raw!r}") from None
+    return coerce_fields(Scene, {field.name: value}, "options")[field.name]
+
+
+def scene_from_args(args) -> Scene:
+    """The scene from ``--config`` (if any) overridden by the scene options."""
+    data = {}
+    if args.config:
+        try:
+            with open(args.config, "rb") as fh:
+                data = tomllib.load(fh)
+        except OSError as exc:
+            raise ConfigError(f"config: cannot read {args.config}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config: {args.config} is not valid TOML: {exc}") from None
+        data = coerce_fields(Scene, data, args.config)
+    for f in dataclasses.fields(Scene):
+        raw = getattr(args, f.name)
+        if raw is not None:
+            data[f.name] = _parse_value(f, raw)
+    return Scene(**data)
+
+
+def check_output_file(path: str, option: str):
+    """Refuse a path whose directory is missing or not writable, or that is a directory."""
+    if os.path.isdir(path):
+        raise ConfigError(f"{option}: {path} is a directory")
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise ConfigError(f"{option}: directory {directory} does not exist")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option}: directory {directory} is not writable")
+
+
+def check_output_dir(path: str, option: str):
+    """A writable directory, or one that can be created in a writable parent."""
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            raise ConfigError(f"{option}: {path} exists and is not a directory")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise ConfigError(f"{option}: directory {path} is not writable")
+        return
+    check_output_file(path, option)
+
+
+def _optional_module(name: str):
+    """The module, or None when it is not part of this installation."""
+    if name in sys.modules:
+        return sys.modules[name]
+    try:
+        if importlib.util.find_spec(name) is None:
+            return None
+    except ModuleNotFoundError:
+        return None
+    return importlib.import_module(name)
+
+
+def _snapshot_fn():
+    plot = _optional_module("jaxdem.plot")
+    fn = getattr(plot, "snapshot", None) if plot is not None else None
+    if fn is None:
+        raise ConfigError("snapshot: jaxdem.plot.snapshot is not available in this installation")
+    return fn
+
+
+# ---- deposit -------------------------------------------------------------------------
+
+
+def _boundary_recorder(progress):
+    """A progress callable that also remembers the last chunk boundary (for Ctrl-C)."""
+    last = types.SimpleNamespace(runner=None)
+
+    def record(runner):
+        last.runner = types.SimpleNamespace(
+            model=runner.model, params=runner.params, state=runner.state,
+            wall_seconds=runner.wall_seconds, reallocations=runner.reallocations)
+        if progress is not None:
+            progress(runner)
+
+    return record, last
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+def check_deposit(args):
+    """Every check of a deposit command that needs no jax: (scene, checkpoint path,
+    snapshot function or None, measure module or None). Raises ConfigError."""
+    scene = scene_from_args(args)
+    check_output_file(args.out, "out")
+    snapshot = None
+    if args.snapshot:
+        check_output_file(args.snapshot, "snapshot")
+        snapshot = _snapshot_fn()
+    from . import checkpoint
+    from .model import box_geometry, check_precision
+
+    ckpt_path = checkpoint.checkpoint_path(args.out)
+    if args.resume:
+        checkpoint.check_config(ckpt_path, scene)
+    check_precision(scene, box_geometry(scene)[1])
+    measure = None if args.no_measure else _optional_module("jaxdem.measure")
+    if measure is None and not args.no_measure:
+        print("jaxdem deposit: warning: jaxdem.measure is not available; the result will have "
+              "no measure group", file=sys.stderr)
+    return scene, ckpt_path, snapshot, measure
+
+
+def _measure(measure, runner):
+    """The measurement dict as numpy, or None (with a message) if it fails."""
+    import numpy as np
+
+    try:
+        raw = measure.measure(runner.model, runner.params, runner.state)
+        return {k: np.asarray(v) for k, v in raw.items()}
+    except Exception as exc:  # keep the packing even if a measurement fails
+        print(f"jaxdem deposit: measurement failed ({type(exc).__name__}: {exc}); "
+              "writing the result without the measure group", file=sys.stderr)
+        return None
+
+
+def deposit(args) -> int:
+    t_start = time.perf_counter()
+    scene, ckpt_path, snapshot, measure = check_deposit(args)
+
+    # ---- inputs are valid: from here on jax compiles and runs ----
+    from . import checkpoint, io
+    from .errors import CapacityError, SimulationError
+    from .model import prepare_deposition, time_step
+    from .runner import Runner, progress_bar
+
+    ts = time_step(scene)
+    bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
+    record, last = _boundary_recorder(bar)
+    save = lambda runner: checkpoint.save(ckpt_path, runner, scene)  # noqa: E731
+    options = dict(chunk_steps=scene.chunk_steps, progress=record, checkpoint=save,
+                   checkpoint_seconds=scene.checkpoint_seconds,
+                   hint=f"dt = {ts.dt:.3g} s, contact time {ts.contact_time:.3g} s")
+    if args.resume:
+        runner = checkpoint.restore(checkpoint.load(ckpt_path, scene), **options)
+        print(f"resuming from step {int(runner.steps.min())} ({ckpt_path})", file=sys.stderr)
+    else:
+        runner = Runner.from_simulation(prepare_deposition(scene), **options)
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        runner.run_deposition()
+    except (KeyboardInterrupt, _Terminated):
+        _end_bar(bar)
+        if last.runner is None:
+            print("jaxdem deposit: interrupted before the first chunk finished", file=sys.stderr)
+        else:
+            save(last.runner)  # the last chunk boundary: resumes bit for bit
+            print(f"jaxdem deposit: interrupted at step {int(last.runner.state.step.min())}; "
+                  f"checkpoint {ckpt_path}; continue with --resume", file=sys.stderr)
+        return 130
+    except (SimulationError, CapacityError) as exc:
+        _end_bar(bar)
+        print(f"jaxdem deposit: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    _end_bar(bar)
+
+    measurements = _measure(measure, runner) if measure is not None else None
+    io.write_run(args.out, runner, [scene], measurements=measurements)
+    if args.keep_checkpoint:
+        save(runner)
+    else:
+        checkpoint.maybe_remove(ckpt_path)
+    if snapshot is not None:
+        snapshot(args.out, args.snapshot)
+
+    steps = int(runner.steps.max())
+    verdict = ("relaxed" if bool(runner.state.feed.relaxed.all())
+               else "NOT relaxed: step limit reached")
+    print(f"{verdict} ({steps} steps, {steps * ts.dt:.4g} s simulated; wall time "
+          f"{runner.wall_seconds:.1f} s integrating, {time.perf_counter() - t_start:.1f} s "
+          f"this session); wrote {args.out}")
+    return 1 if measure is not None and measurements is None else 0
+
+
+def _end_bar(bar):
+    if bar is not None:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+# ---- plot, sweep, calibrate ----------------------------------------------------------
+
+
+def plot(args) -> int:
+    if not os.path.isfile(args.file) or not os.access(args.file, os.R_OK):
+        raise ConfigError(f"file: {args.file} is not a readable file")
+    check_output_dir(args.out, "out")
+    module = _optional_module("jaxdem.plot")
+    if module is None:
+        raise ConfigError("plot: jaxdem.plot is not available in this installation")
+    os.makedirs(args.out, exist_ok=True)
+    module.plot_file(args.file, args.out)
+    return 0
+
+
+def _dispatch(command: str, argv: list) -> int:
+    module = _optional_module(DISPATCHED[command])
+    if module is None or not hasattr(module, "main"):
+        _error(command, f"{DISPATCHED[command]} is not available in this installation")
+        return 2
+    result = module.main(argv)
+    return int(result or 0)
+
+
+def _error(command, message: str):
+    prefix = f"jaxdem {command}" if command else "jaxdem"
+    print(f"{prefix}: error: {message}", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DISPATCHED:
+        return _dispatch(argv[0], argv[1:])
+    command = argv[0] if argv and not argv[0].startswith("-") else None
+    try:
+        args = build_parser().parse_args(argv)
+        return deposit(args) if args.command == "deposit" else plot(args)
+    except (UsageError, ConfigError) as exc:
+        _error(command, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
