@@ -44,7 +44,7 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-class _Terminated(Exception):
+class _Terminated(BaseException):
     """SIGTERM, handled like Ctrl-C."""
 
 
@@ -170,11 +170,25 @@ def _optional_module(name: str):
 
 
 def _snapshot_fn():
+    """``draw(result_path, png_path)``: ``jaxdem.plot.snapshot`` if it exists, else the
+    packing figure (``fig_packing``) moved to ``png_path``."""
     plot = _optional_module("jaxdem.plot")
-    fn = getattr(plot, "snapshot", None) if plot is not None else None
-    if fn is None:
-        raise ConfigError("snapshot: jaxdem.plot.snapshot is not available in this installation")
-    return fn
+    if plot is not None and hasattr(plot, "snapshot"):
+        return plot.snapshot
+    if plot is None or not hasattr(plot, "fig_packing"):
+        raise ConfigError("snapshot: jaxdem.plot is not available in this installation")
+
+    def draw(result_path: str, png_path: str):
+        import shutil
+        import tempfile
+
+        work = tempfile.mkdtemp(dir=os.path.dirname(os.path.abspath(png_path)), prefix=".snap")
+        try:
+            os.replace(plot.fig_packing(plot.read_for_plot(result_path), work), png_path)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+
+    return draw
 
 
 # ---- deposit -------------------------------------------------------------------------

@@ -125,8 +125,17 @@ def segment_distance(bi: Body, bj: Body):
     return jnp.where(segments_cross(bi, bj), 0.0, jnp.min(dist, axis=-1))
 
 
+CROSS_TOLERANCE = 1e-3  # [w] endpoints this close to the other line do not count as crossing
+
+
 def segments_cross(bi: Body, bj: Body):
-    """True where the two core segments properly intersect (deep overlap)."""
+    """True where the two core segments properly intersect (deep overlap).
+
+    Each segment's endpoints must lie on opposite sides of the other's line by
+    more than ``CROSS_TOLERANCE``: nearly collinear rods meeting end to end sit
+    within round-off of each other's line and are not crossing (their overlap,
+    if any, is seen by the vertex slots and the deep-overlap check).
+    """
     i0x, i0y = bi.x - bi.a * bi.ux, bi.y - bi.a * bi.uy
     j0x, j0y = bj.x - bj.a * bj.ux, bj.y - bj.a * bj.uy
     j1x, j1y = bj.x + bj.a * bj.ux, bj.y + bj.a * bj.uy
@@ -135,9 +144,12 @@ def segments_cross(bi: Body, bj: Body):
     def side(ox, oy, ux, uy, px, py):
         return ux * (py - oy) - uy * (px - ox)
 
-    s1 = side(i0x, i0y, bi.ux, bi.uy, j0x, j0y) * side(i0x, i0y, bi.ux, bi.uy, j1x, j1y)
-    s2 = side(j0x, j0y, bj.ux, bj.uy, i0x, i0y) * side(j0x, j0y, bj.ux, bj.uy, i1x, i1y)
-    return (s1 < 0) & (s2 < 0) & (bi.a > 0) & (bj.a > 0)
+    def opposite(a, b):
+        return (a * b < 0) & (jnp.minimum(jnp.abs(a), jnp.abs(b)) > CROSS_TOLERANCE)
+
+    c1 = opposite(side(i0x, i0y, bi.ux, bi.uy, j0x, j0y), side(i0x, i0y, bi.ux, bi.uy, j1x, j1y))
+    c2 = opposite(side(j0x, j0y, bj.ux, bj.uy, i0x, i0y), side(j0x, j0y, bj.ux, bj.uy, i1x, i1y))
+    return c1 & c2 & (bi.a > 0) & (bj.a > 0)
 
 
 TIE_WIDTH = 0.1  # relative overlap difference over which "weaker" ramps from 0 to 1

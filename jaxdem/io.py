@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import warnings
 from typing import Mapping, Optional, Sequence
 
 import h5py
@@ -66,7 +67,7 @@ DATASET_UNITS = {
 AXIS_SUFFIXES = ("_depth", "_bins")
 
 REQUIRED = ("aspect", "bond", "state/position", "state/angle", "state/active", "relaxed", "steps")
-MEASURE_KEYS = ("packing_fraction", "density_profile", "density_depth", "orientation_hist",
+SPEC_MEASURE_KEYS = ("packing_fraction", "density_profile", "density_depth", "orientation_hist",
                 "orientation_bins", "order", "principal_hist", "pressure_profile",
                 "pressure_depth", "janssen_sigma_m", "janssen_hs_over_w")
 
@@ -177,6 +178,10 @@ def write_result(path: str, *, config, aspect, bond, position, angle, active, re
             raise ValueError(f"{key}: expected shape ({b}, {n}), got {data[key].shape}")
     if measurements is not None:
         data.update({"measure/" + k: v for k, v in _measure_arrays(measurements, b).items()})
+        missing = [k for k in SPEC_MEASURE_KEYS if k not in measurements]
+        if missing:
+            warnings.warn(f"measure: SPEC 5 names missing from the result: {', '.join(missing)}",
+                          RuntimeWarning, stacklevel=2)
     attrs = {"jaxdem_version": _version(), "config": text, "units": UNITS, **UNIT_ATTRS,
              "dt": _per_scene(dt, b, "dt"), "wall_seconds": float(wall_seconds),
              "width": _per_scene(width, b, "width")}

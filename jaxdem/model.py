@@ -221,17 +221,64 @@ def warn_unstable(scene: Scene, ts: TimeStep):
 
 def prepare_deposition(scene: Scene) -> Simulation:
     """The paper's deposition: empty box, grains fed inside the compiled loop."""
+    model, params = _deposition_parts(scene)
+    return _deposition_state(scene, model, params)
+
+
+def _deposition_parts(scene: Scene):
     ts = time_step(scene)
     warn_unstable(scene, ts)
     band, top = box_geometry(scene)
     check_precision(scene, top)
-    dtype = dtype_of(scene)
     cell = scene.aspect_ratio + scene.skin
     walls = box_walls(scene, top)
     model = _static_model(scene, scene.n_grains, len(walls), cell, top, deposition=True)
-    params = make_params(scene, walls, ts.dt, cell, band)
+    return model, make_params(scene, walls, ts.dt, cell, band)
+
+
+def _deposition_state(scene: Scene, model: Model, params: Params) -> Simulation:
+    dtype = dtype_of(scene)
     grains = _empty_grains(model.n_slots, dtype, scene.integrator == "gear")
     return Simulation(model, params, _initial_state(model, grains, scene.seed, dtype))
+
+
+STATIC_FIELDS = ("integrator", "dtype", "insertion")
+
+
+def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
+    """Several depositions as one batch (leading axis B): one compiled program.
+
+    Shapes are sized for the largest point (grain slots, neighbour and cell
+    capacity, grid); everything else (box width, shape, masses, force
+    constants, cohesion, time step, feed) is per-point data. The points must
+    agree on the static choices ``integrator``, ``dtype`` and ``insertion``; the
+    physics terms traced are the union over the points (a point without
+    cohesion has zero cohesive force).
+    """
+    scenes = list(scenes)
+    if not scenes:
+        raise ConfigError("grid: no scene to run")
+    for name in STATIC_FIELDS:
+        values = {getattr(sc, name) for sc in scenes}
+        if len(values) > 1:
+            raise ConfigError(f"{name}: every point of a batch needs the same value, got {sorted(values)}")
+    parts = [_deposition_parts(sc) for sc in scenes]
+    models = [m for m, _ in parts]
+    model = dataclasses.replace(
+        models[0],
+        n_slots=max(m.n_slots for m in models),
+        capacity=max(m.capacity for m in models),
+        cell_capacity=max(m.cell_capacity for m in models),
+        grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
+        cohesion=any(m.cohesion for m in models),
+        friction=any(m.friction for m in models),
+        damping=any(m.damping for m in models),
+        gravity=any(m.gravity for m in models),
+    )
+    sims = [_deposition_state(sc, model, p) for sc, (_, p) in zip(scenes, parts)]
+    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.params for s in sims])
+    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.state for s in sims])
+    return Simulation(model, params, state)
 
 
 def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_velocity=None,

@@ -156,22 +156,27 @@ def covered_areas(grains: Grains, rectangles, band_x, band_y, n_bins: int, n_alo
     scale = _area_scale(grains, n_along, n_across)[:, None]
     rect = jnp.asarray(rectangles, grains.position.dtype)
     span = jnp.maximum(band_y[1] - band_y[0], 1e-30)
+    bins = jnp.arange(n_bins)
 
+    # accumulate per grain, then reduce over grains once: a float32 sum of ~1e5 small
+    # samples into one cell would drift by ~1e-3
     def row(carry, i):
         rect_area, band_area = carry
         x, y, w = _sample_row(grains, i, n_along, n_across)
         w = w * scale
         inside = ((x[None] >= rect[:, 0, None, None]) & (x[None] < rect[:, 1, None, None])
                   & (y[None] >= rect[:, 2, None, None]) & (y[None] < rect[:, 3, None, None]))
-        rect_area = rect_area + jnp.sum(jnp.where(inside, w[None], 0.0), axis=(1, 2))
+        rect_area = rect_area + jnp.sum(jnp.where(inside, w[None], 0.0), axis=2).T
         k = jnp.floor((y - band_y[0]) / span * n_bins).astype(jnp.int32)
-        in_band = (x >= band_x[0]) & (x < band_x[1]) & (k >= 0) & (k < n_bins)
-        band_area = band_area.at[jnp.where(in_band, k, n_bins)].add(w, mode="drop")
+        k = jnp.where((x >= band_x[0]) & (x < band_x[1]), k, -1)
+        one_hot = k[..., None] == bins  # (N, n_across, n_bins)
+        band_area = band_area + jnp.sum(jnp.where(one_hot, w[..., None], 0.0), axis=1)
         return (rect_area, band_area), None
 
-    zero = (jnp.zeros(rect.shape[0], rect.dtype), jnp.zeros(n_bins, rect.dtype))
+    n = grains.half_length.shape[0]
+    zero = (jnp.zeros((n, rect.shape[0]), rect.dtype), jnp.zeros((n, n_bins), rect.dtype))
     (rect_area, band_area), _ = jax.lax.scan(row, zero, jnp.arange(n_along))
-    return rect_area, band_area
+    return jnp.sum(rect_area, axis=0), jnp.sum(band_area, axis=0)
 
 
 def packing(grains: Grains, box_width, n_bins: int = 20, n_along: int = 32,

@@ -49,10 +49,11 @@ def index(tree, i):
 
 
 _CHUNKS: dict = {}
+_COMPILED: dict = {}
 
 
 def chunk_fn(model: Model, length: int):
-    """Compiled ``(params, state) -> state`` advancing ``length`` batched steps."""
+    """Jitted ``(params, state) -> state`` advancing ``length`` batched steps."""
     key = (model, length)
     if key not in _CHUNKS:
         step = make_batched_step(model)
@@ -112,7 +113,8 @@ class Runner:
     progress: Optional[Callable] = None
     checkpoint: Optional[Callable] = None
     checkpoint_seconds: float = 300.0
-    wall_seconds: float = 0.0  # time spent integrating
+    wall_seconds: float = 0.0  # time spent integrating (compilation excluded)
+    compile_seconds: float = 0.0  # time spent compiling chunks
     reallocations: int = 0
 
     @classmethod
@@ -125,10 +127,20 @@ class Runner:
     def steps(self) -> np.ndarray:
         return np.asarray(self.state.step)
 
+    def _compiled(self, model: Model, length: int, state: SimState):
+        """The chunk executable for these shapes; compile time is counted apart."""
+        key = (model, length, jax.tree_util.tree_structure(state),
+               tuple(x.shape for x in jax.tree_util.tree_leaves(state)))
+        if key not in _COMPILED:
+            t0 = time.perf_counter()
+            _COMPILED[key] = chunk_fn(model, length).lower(self.params, state).compile()
+            self.compile_seconds += time.perf_counter() - t0
+        return _COMPILED[key]
+
     def _chunk(self, length: int):
-        start = self.state
+        model, start = self.model, self.state
         while True:
-            fn = chunk_fn(self.model, length)
+            fn = self._compiled(model, length, start)
             t0 = time.perf_counter()
             out = fn(self.params, start)
             overflow = bool(np.any(np.asarray(out.contacts.overflow)))
@@ -136,11 +148,12 @@ class Runner:
             if not overflow:
                 break
             # re-run the chunk from its start with larger lists: no contact is lost
-            self.model, start = reallocate(self.model, self.params, start.replace(
+            model, start = reallocate(model, self.params, start.replace(
                 contacts=start.contacts.replace(max_neighbors=out.contacts.max_neighbors,
                                                 max_cell=out.contacts.max_cell)))
             self.reallocations += 1
-        self.state = out
+        # model and state change together, only once the chunk has succeeded
+        self.model, self.state = model, out
         self._raise_errors()
 
     def _raise_errors(self):
@@ -186,16 +199,17 @@ class Runner:
 
 def progress_bar(total_grains: int, dt: float, stream=sys.stderr):
     """A one-line terminal progress display (grains, simulated time, KE, speed)."""
-    t_start = time.perf_counter()
     first = {}
 
     def show(runner: Runner):
         s = runner.state
         steps = int(np.min(np.asarray(s.step)))
-        first.setdefault("steps", steps)
+        first.setdefault("steps", 0)
+        first.setdefault("wall", 0.0)
         inserted = int(np.sum(np.asarray(s.feed.inserted)))
         ke = float(np.mean(np.asarray(s.kinetic_energy)))
-        rate = (steps - first["steps"]) / max(time.perf_counter() - t_start, 1e-9)
+        # steps per second of integration (compilation excluded)
+        rate = (steps - first["steps"]) / max(runner.wall_seconds - first["wall"], 1e-9)
         done = int(np.sum(np.asarray(s.feed.done)))
         n_b = np.asarray(s.step).shape[0]
         frac = min(1.0, inserted / max(total_grains, 1))

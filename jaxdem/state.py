@@ -34,7 +34,6 @@ class Model:
     deposition: bool = False  # grains are inserted during the run
     insertion: str = "top"
     insert_candidates: int = 8  # random x tried per insertion
-    insert_recent: int = 24  # recently inserted grains checked for room
 
     def with_capacity(self, capacity=None, cell_capacity=None) -> "Model":
         return dataclasses.replace(

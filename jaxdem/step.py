@@ -9,6 +9,8 @@ expensive side every step for every scene.
 
 from __future__ import annotations
 
+import collections
+
 import jax
 import jax.numpy as jnp
 
@@ -16,6 +18,9 @@ from . import deposition, errors, integrators
 from .forces import system_forces
 from .neighbors import build, needs_rebuild
 from .state import Model, Params, SimState
+
+
+TRACES = collections.Counter()  # model -> times its step was traced (tests: once per run)
 
 
 def _checks(state: SimState, c) -> SimState:
@@ -46,6 +51,7 @@ def make_step(model: Model):
     advance = integrators.get(model.integrator)
 
     def step(params: Params, state: SimState) -> SimState:
+        TRACES[model] += 1
         start = state
         contacts = state.contacts
 

@@ -133,36 +133,60 @@ def _deposit(out, cache, *extra):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_kill_and_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
-    ref_out, out = tmp_path / "ref" / "r.h5", tmp_path / "run" / "r.h5"
-    ref_out.parent.mkdir()
-    out.parent.mkdir()
-    cache = tmp_path / "jax-cache"
-    reference = _deposit(ref_out, cache)
-    f_out, f_err = reference.communicate(timeout=300)
-    assert reference.returncode == 0, f_err
-
+def _interrupt(out, cache, sig):
+    """Start a run, send ``sig`` once its first checkpoint exists; the checkpoint's step."""
     victim = _deposit(out, cache)
     ckpt = Path(checkpoint.checkpoint_path(out))
     deadline = time.monotonic() + 120
     while not ckpt.exists() and victim.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
-    victim.send_signal(signal.SIGKILL)
-    _, err = victim.communicate()
-    assert victim.returncode == -signal.SIGKILL, f"run ended before it was killed: {err}"
-    assert not out.exists()
-    killed_at = checkpoint.read_header(str(ckpt)).steps[0]
+    victim.send_signal(sig)
+    _, err = victim.communicate(timeout=120)
+    return victim.returncode, err, checkpoint.read_header(str(ckpt)).steps[0]
 
+
+def _resume(out, cache, killed_at):
     resumed = _deposit(out, cache, "--resume")
     r_out, r_err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, r_err
     assert f"resuming from step {killed_at}" in r_err
+    assert "NOT relaxed: step limit reached" in r_out
 
-    final_steps = checkpoint.read_header(str(checkpoint.checkpoint_path(ref_out))).steps[0]
-    assert 0 < killed_at < final_steps
-    assert_same_arrays(npz_arrays(checkpoint.checkpoint_path(ref_out)), npz_arrays(ckpt))
+
+def _assert_same_run(ref_out, out):
+    assert_same_arrays(npz_arrays(checkpoint.checkpoint_path(ref_out)),
+                       npz_arrays(checkpoint.checkpoint_path(out)))
     a, b = io.read_result(str(ref_out)), io.read_result(str(out))
     assert a["scene"] == b["scene"] and a["scene"].seed == 5
     for key in ("state/position", "state/angle", "state/active", "steps", "relaxed"):
         assert np.array_equal(_bits(a[key]), _bits(b[key])), key
-    assert "NOT relaxed: step limit reached" in r_out and "NOT relaxed" in f_out
+
+
+def test_kill_and_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
+    # the session's persistent cache (tests/conftest.py) if there is one: warm reruns are fast
+    cache = jax.config.jax_compilation_cache_dir or tmp_path / "jax-cache"
+    ref_out = tmp_path / "ref" / "r.h5"
+    ref_out.parent.mkdir()
+    reference = _deposit(ref_out, cache)
+    f_out, f_err = reference.communicate(timeout=300)
+    assert reference.returncode == 0, f_err
+    assert "NOT relaxed: step limit reached" in f_out
+    final_steps = checkpoint.read_header(checkpoint.checkpoint_path(ref_out)).steps[0]
+
+    # SIGKILL: nothing runs on the way out; the last periodic checkpoint is all there is
+    out = tmp_path / "kill" / "r.h5"
+    out.parent.mkdir()
+    code, err, killed_at = _interrupt(out, cache, signal.SIGKILL)
+    assert code == -signal.SIGKILL, f"run ended before it was killed: {err}"
+    assert not out.exists() and 0 < killed_at < final_steps
+    _resume(out, cache, killed_at)
+    _assert_same_run(ref_out, out)
+
+    # SIGTERM (a batch system's preemption): checkpoint at the last chunk boundary, exit 130
+    out = tmp_path / "term" / "r.h5"
+    out.parent.mkdir()
+    code, err, stopped_at = _interrupt(out, cache, signal.SIGTERM)
+    assert code == 130 and "continue with --resume" in err, err
+    assert not out.exists() and 0 < stopped_at < final_steps
+    _resume(out, cache, stopped_at)
+    _assert_same_run(ref_out, out)

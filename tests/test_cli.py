@@ -149,12 +149,12 @@ def test_every_scene_field_has_an_option():
     assert {f for f in Scene.__dataclass_fields__} <= dests
 
 
-def test_deposit_end_to_end_with_config_and_overrides(tmp_path, capsys):
+def test_deposit_end_to_end_with_config_overrides_and_snapshot(tmp_path, capsys):
     config = tmp_path / "scene.toml"
     config.write_text(TINY.replace(seed=9, mu=0.4).to_toml())
     out = tmp_path / "r.h5"
     code = cli.main(["deposit", "--config", str(config), "--seed", "3", "--mu", "0.5",
-                     "--out", str(out)])
+                     "--out", str(out), "--snapshot", str(tmp_path / "snap.png")])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     last = captured.out.strip().splitlines()[-1]
@@ -165,4 +165,5 @@ def test_deposit_end_to_end_with_config_and_overrides(tmp_path, capsys):
     have_measure = cli._optional_module("jaxdem.measure") is not None
     assert ("measure/packing_fraction" in result) == have_measure
     assert not (tmp_path / "r.h5.ckpt").exists()  # removed once the result is written
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5", "scene.toml"]
+    assert (tmp_path / "snap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5", "scene.toml", "snap.png"]

@@ -122,7 +122,7 @@ def test_exception_mid_write_leaves_no_file_and_no_temp(tmp_path):
     path = tmp_path / "x.h5"
     # an object array fails inside h5py after the state datasets are written
     bad = {"packing_fraction": np.zeros(2), "order": np.array([object(), object()], dtype=object)}
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError), pytest.warns(RuntimeWarning, match="missing"):
         io.write_result(str(path), **_arrays(measurements=bad))
     assert os.listdir(tmp_path) == []
 

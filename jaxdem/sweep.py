@@ -1,0 +1,631 @@
+"""Sweeps: a grid of scenes run as vmapped, sharded batches of one compiled program.
+
+A sweep file (TOML) has three tables::
+
+    [scene]            # Scene fields shared by every point (jaxdem.scene.Scene)
+    n_grains = 300
+    [grid]             # lists; the grid is their Cartesian product, first key slowest
+    aspect_ratio = [2, 3, 5, 10]
+    bond_number = [0, 1e3, 1e4]
+    [sweep]            # optional run options (SweepOptions)
+    max_batch = 0
+
+Data flow: ``load_sweep -> [batch: prepare -> shard -> Runner.run_deposition ->
+measure -> parts file]* -> io.write_result``. Every batch has the same static
+model (capacities sized for the largest point of the whole grid) and the same
+size ``B`` (the last batch padded with copies of a point, as is the padding to a
+multiple of the device count), so the whole grid compiles one chunk program.
+Box width, grain shape, masses, force constants, cohesion, time step and feed
+are per-point data; a point that has finished waits, frozen, for the others.
+
+Files next to ``OUT``: ``OUT.parts.npz`` (the finished batches' results and
+the batch layout, rewritten atomically after each batch) and ``OUT.ckpt`` (the
+batch in progress, :mod:`jaxdem.checkpoint`, every ``checkpoint_seconds`` and
+on Ctrl-C / SIGTERM). ``resume=True`` continues from them bit for bit; both are
+removed once ``OUT`` is written. The result is the SPEC 5 layout with one row
+per grid point in grid order; its ``config`` attribute is the sweep's TOML text.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+from .scene import ConfigError, Scene, coerce_fields
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+TABLES = ("scene", "grid", "sweep")
+PARTS_FORMAT = "jaxdem-sweep-parts-1"
+SHARED_ONLY = ("integrator", "dtype", "insertion", "chunk_steps", "checkpoint_seconds")
+
+
+@dataclass(frozen=True)
+class SweepOptions:
+    """The ``[sweep]`` table.
+
+    max_batch: most grid points run at once; 0 chooses it from the measured
+        per-point memory footprint.
+    chunk_steps: steps per compiled chunk; 0 takes the scenes' ``chunk_steps``.
+    checkpoint_seconds: wall time between checkpoints [s]; < 0 takes the scenes'.
+    memory_fraction: share of the available memory a batch may use.
+    max_steps: stop a batch after this many steps (0: run until every point has
+        relaxed or used its relaxation time); unfinished points say ``relaxed = false``.
+    """
+
+    max_batch: int = 0
+    chunk_steps: int = 0
+    checkpoint_seconds: float = -1.0
+    memory_fraction: float = 0.5
+    max_steps: int = 0
+
+    def __post_init__(self):
+        for name in ("max_batch", "chunk_steps", "max_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.memory_fraction <= 1.0:
+            raise ConfigError(f"memory_fraction: must be in (0, 1], got {self.memory_fraction}")
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep: the grid points as validated scenes, in grid order."""
+
+    scenes: tuple  # (P,) Scene
+    grid: dict  # name -> tuple of values, in file order
+    shared: dict  # [scene] fields
+    options: SweepOptions
+    text: str  # the TOML text (the result's ``config``)
+    where: str = "sweep"
+
+    @property
+    def n_points(self) -> int:
+        return len(self.scenes)
+
+    @property
+    def chunk_steps(self) -> int:
+        return self.options.chunk_steps or self.scenes[0].chunk_steps
+
+    @property
+    def checkpoint_seconds(self) -> float:
+        s = self.options.checkpoint_seconds
+        return s if s >= 0 else self.scenes[0].checkpoint_seconds
+
+    def replace_options(self, **changes) -> "Sweep":
+        return dataclasses.replace(self, options=dataclasses.replace(self.options, **changes))
+
+    def label(self, i: int) -> str:
+        return ", ".join(f"{k}={getattr(self.scenes[i], k)!r}" for k in self.grid)
+
+
+# ---- reading ---------------------------------------------------------------------------
+
+
+def load_sweep(path: str) -> Sweep:
+    """Read and validate a sweep file (no jax work); bad input raises ConfigError."""
+    try:
+        with open(path, "rb") as fh:
+            text = fh.read().decode()
+    except OSError as exc:
+        raise ConfigError(f"sweep: cannot read {path}: {exc.strerror}") from None
+    return parse_sweep(text, where=str(path))
+
+
+def parse_sweep(text: str, where: str = "sweep") -> Sweep:
+    """A :class:`Sweep` from TOML text. Refuses unknown keys, an empty grid, lists
+    that are empty or repeat a value, and invalid values, naming the field."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from None
+    for key, value in data.items():
+        if key not in TABLES:
+            raise ConfigError(f"{where}: unknown key '{key}' (tables are [scene], [grid], [sweep])")
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: '{key}' must be a table [{key}]")
+    shared = coerce_fields(Scene, data.get("scene", {}), f"{where} [scene]")
+    options = SweepOptions(**coerce_fields(SweepOptions, data.get("sweep", {}), f"{where} [sweep]"))
+    grid = _parse_grid(data.get("grid", {}), shared, where)
+    scenes = []
+    for combo in itertools.product(*grid.values()):
+        point = dict(zip(grid, combo))
+        try:
+            scenes.append(Scene(**shared, **point))
+        except ConfigError as exc:
+            desc = ", ".join(f"{k}={v!r}" for k, v in point.items())
+            raise ConfigError(f"{where}: grid point ({desc}): {exc}") from None
+    sweep = Sweep(tuple(scenes), grid, shared, options, text, where)
+    _check_points(sweep)
+    return sweep
+
+
+def _parse_grid(table: dict, shared: dict, where: str) -> dict:
+    if not table:
+        raise ConfigError(f"{where} [grid]: empty grid (give lists, e.g. aspect_ratio = [2, 3])")
+    grid = {}
+    for key, values in table.items():
+        name = f"grid.{key}"
+        if not isinstance(values, list):
+            raise ConfigError(f"{where}: {name}: expected a list of values, got {values!r}")
+        if not values:
+            raise ConfigError(f"{where}: {name}: empty list")
+        if key in shared:
+            raise ConfigError(f"{where}: {name}: also set in [scene]")
+        coerced = [coerce_fields(Scene, {key: v}, f"{where} [grid]")[key] for v in values]
+        if len(set(coerced)) != len(coerced):
+            raise ConfigError(f"{where}: {name}: a value is listed twice")
+        if key in SHARED_ONLY and len(coerced) > 1:
+            raise ConfigError(f"{where}: {name}: one value per sweep (set it in [scene])")
+        grid[key] = tuple(coerced)
+    return grid
+
+
+def _check_points(sweep: Sweep):
+    """Checks the engine would make at compile time, made now (float32 precision)."""
+    from .model import box_geometry, check_precision
+
+    for i, scene in enumerate(sweep.scenes):
+        try:
+            check_precision(scene, box_geometry(scene)[1])
+        except ConfigError as exc:
+            raise ConfigError(f"{sweep.where}: grid point ({sweep.label(i)}): {exc}") from None
+
+
+def sweep_hash(sweep: Sweep) -> str:
+    return hashlib.sha256(sweep.text.encode()).hexdigest()
+
+
+# ---- batches ---------------------------------------------------------------------------
+
+
+def grid_model(scenes):
+    """The static model of the whole grid: each capacity the largest over the points."""
+    from . import model as engine
+
+    models = [engine._deposition_parts(s)[0] for s in scenes]
+    return dataclasses.replace(
+        models[0],
+        n_slots=max(m.n_slots for m in models), capacity=max(m.capacity for m in models),
+        cell_capacity=max(m.cell_capacity for m in models),
+        grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
+        cohesion=any(m.cohesion for m in models), friction=any(m.friction for m in models),
+        damping=any(m.damping for m in models), gravity=any(m.gravity for m in models))
+
+
+def batch_simulation(scenes, model):
+    """One batched Simulation of ``scenes`` with the shapes of ``model`` (the grid's)."""
+    import jax
+    import jax.numpy as jnp
+
+    from . import model as engine
+
+    sims = [engine._deposition_state(s, model, engine._deposition_parts(s)[1]) for s in scenes]
+    stack = lambda *x: jnp.stack(x)  # noqa: E731
+    return engine.Simulation(model, jax.tree_util.tree_map(stack, *[s.params for s in sims]),
+                             jax.tree_util.tree_map(stack, *[s.state for s in sims]))
+
+
+@dataclass(frozen=True)
+class Layout:
+    batch_size: int  # B, a multiple of the device count
+    batches: tuple  # tuple of tuples of point indices (unpadded)
+    per_point_bytes: float = 0.0  # measured footprint per point and device (0: not measured)
+    available_bytes: int = 0
+
+
+def _batches(n_points: int, size: int) -> tuple:
+    return tuple(tuple(range(i, min(i + size, n_points))) for i in range(0, n_points, size))
+
+
+def choose_layout(sweep: Sweep, model, sharding, max_batch: int = 0) -> Layout:
+    """Batch size: ``max_batch`` if given, else the largest that fits in memory.
+
+    The footprint is measured: the chunk is compiled for the first batch at the
+    largest candidate size and its ``memory_analysis()`` divided by the points
+    per device; the compiled program is kept (jit cache) when it fits.
+    """
+    from . import sharding as sh
+    from .runner import chunk_fn
+
+    devices = sh.n_devices(sharding)
+    full = sh.padded_size(sweep.n_points, devices)
+    limit = max_batch or sweep.options.max_batch
+    size = full if not limit else max(devices, min(full, (limit // devices) * devices))
+    if limit:
+        return Layout(size, _batches(sweep.n_points, size))
+    available = sh.available_bytes()
+    sim = _placed(sweep, model, list(range(min(size, sweep.n_points))), size, sharding)
+    state_bytes = sh.tree_bytes((sim.params, sim.state)) / size
+    compiled = chunk_fn(model, sweep.chunk_steps).lower(sim.params, sim.state).compile()
+    total = sh.compiled_bytes(compiled)
+    per_point = (total / (size / devices)) if total else 3.0 * state_bytes
+    size = min(size, sh.fit_batch(per_point, available, sweep.options.memory_fraction, devices,
+                                  sweep.n_points))
+    return Layout(size, _batches(sweep.n_points, size), per_point, available)
+
+
+def _placed(sweep: Sweep, model, points, size: int, sharding):
+    from . import sharding as sh
+
+    padded = sh.pad_indices(points, size)
+    sim = batch_simulation([sweep.scenes[i] for i in padded], model)
+    return sim._replace(params=sh.put_batch(sim.params, sharding),
+                        state=sh.put_batch(sim.state, sharding))
+
+
+# ---- running -----------------------------------------------------------------------------
+
+
+@dataclass
+class SweepResult:
+    path: str
+    data: dict  # result arrays, rows in grid order (state/..., measure/..., relaxed, steps, dt)
+    wall_seconds: float  # integrating, all batches
+    layout: Layout
+    n_devices: int
+    slot_steps: int  # B x N_slots x steps summed over batches (work done, padding included)
+    state: object = None  # the last batch's final state (device arrays, sharded)
+
+
+class SweepError(RuntimeError):
+    """A grid point blew up (names the point)."""
+
+
+def parts_path(out: str) -> str:
+    return str(out) + ".parts.npz"
+
+
+def _batch_config(sweep: Sweep, layout: Layout, k: int) -> str:
+    return (sweep.text + f"\n# jaxdem sweep batch {k + 1}/{len(layout.batches)}, "
+            f"size {layout.batch_size}, points {list(layout.batches[k])}\n")
+
+
+def read_parts(path: str, sweep: Sweep):
+    """(meta, arrays) of a parts file made for ``sweep``, or ConfigError."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["meta"]))
+            arrays = {k: npz[k] for k in npz.files if k != "meta"}
+    except FileNotFoundError:
+        raise ConfigError(f"resume: no sweep checkpoint at {path}") from None
+    except Exception as exc:
+        raise ConfigError(f"resume: cannot read {path}: {exc}") from None
+    if meta.get("format") != PARTS_FORMAT:
+        raise ConfigError(f"resume: {path} is not a {PARTS_FORMAT} file")
+    if meta.get("sweep_hash") != sweep_hash(sweep):
+        raise ConfigError(f"resume: {path} was written for another sweep file")
+    return meta, arrays
+
+
+def _write_parts(path: str, meta: dict, arrays: dict):
+    import numpy as np
+
+    from .io import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
+
+
+def _host_results(runner, n_real: int, measurements: dict) -> dict:
+    """This batch's rows (padding dropped) as numpy arrays keyed like the result file."""
+    import numpy as np
+
+    from . import sharding as sh
+
+    s = sh.to_host(runner.state)
+    out = {"state/position": s.grains.position, "state/angle": s.grains.angle,
+           "state/active": s.grains.active, "relaxed": s.feed.relaxed, "steps": s.step,
+           "dt": np.asarray(sh.to_host(runner.params.dt), float)}
+    for key, value in sh.to_host(measurements).items():
+        out["measure/" + key] = value
+    return {k: (v if k.endswith(("_depth", "_bins")) else v[:n_real]) for k, v in out.items()}
+
+
+def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool = True, *,
+              max_batch: int = 0, on_chunk: Optional[Callable] = None,
+              stream=sys.stderr) -> SweepResult:
+    """Run every point of ``sweep`` and write ``out_path`` (SPEC 5 layout, batch axis).
+
+    Args:
+        sweep: from :func:`load_sweep`.
+        out_path: result file (HDF5); ``out_path.parts.npz`` and ``out_path.ckpt``
+            hold the progress meanwhile.
+        resume: continue from those files (same sweep text), bit for bit.
+        progress: a one-line progress display over the whole grid on ``stream``.
+        max_batch: overrides ``[sweep] max_batch`` (0: keep it).
+        on_chunk: ``callable(runner, batch_index)`` after every chunk (tests, tools).
+    Raises:
+        ConfigError (bad resume), SweepError (a point blew up), KeyboardInterrupt
+        (after saving a checkpoint at the last chunk boundary).
+    """
+    import numpy as np
+
+    from . import checkpoint, io
+    from . import sharding as sh
+    from .errors import SimulationError
+    from .measure import measure
+    from .runner import Runner
+
+    ppath, cpath = parts_path(out_path), checkpoint.checkpoint_path(out_path)
+    sharding = sh.batch_sharding()
+    devices = sh.n_devices(sharding)
+    model = grid_model(sweep.scenes)
+    if resume:
+        meta, arrays = read_parts(ppath, sweep)
+        layout = Layout(meta["batch_size"], tuple(tuple(b) for b in meta["batches"]),
+                        meta.get("per_point_bytes", 0.0), meta.get("available_bytes", 0))
+        if layout.batch_size % devices:
+            raise ConfigError(f"resume: batches of {layout.batch_size} do not split over "
+                              f"{devices} devices; resume on the same device count")
+        model = model.with_capacity(*meta["capacity"])
+    else:
+        layout = choose_layout(sweep, model, sharding, max_batch)
+        meta = {"format": PARTS_FORMAT, "sweep_hash": sweep_hash(sweep),
+                "batch_size": layout.batch_size, "batches": [list(b) for b in layout.batches],
+                "per_point_bytes": layout.per_point_bytes,
+                "available_bytes": layout.available_bytes, "done": [], "wall_seconds": 0.0,
+                "slot_steps": 0, "capacity": [model.capacity, model.cell_capacity]}
+        arrays = {}
+        if sh.is_writer():
+            _write_parts(ppath, meta, arrays)
+
+    bar = _Progress(sweep, layout, stream) if progress and sh.is_writer() else None
+    runner = None
+    for k, points in enumerate(layout.batches):
+        if k in meta["done"]:
+            continue
+        config = _batch_config(sweep, layout, k)
+        record = {}
+
+        def after_chunk(r, k=k):
+            record["boundary"] = (r.model, r.params, r.state, r.wall_seconds, r.reallocations)
+            if bar is not None:
+                bar(r, k, meta)
+            if on_chunk is not None:
+                on_chunk(r, k)
+
+        def save(r):
+            host = _Boundary(r.model, sh.to_host(r.params), sh.to_host(r.state), r.wall_seconds,
+                             r.reallocations)
+            if sh.is_writer():
+                checkpoint.save(cpath, host, config)
+
+        options = dict(chunk_steps=sweep.chunk_steps, progress=after_chunk, checkpoint=save,
+                       checkpoint_seconds=sweep.checkpoint_seconds)
+        if resume and os.path.exists(cpath) and checkpoint.read_header(cpath).config == config:
+            ck = checkpoint.load(cpath, config)
+            runner = checkpoint.restore(ck, **options)
+            runner.params = sh.put_batch(runner.params, sharding)
+            runner.state = sh.put_batch(runner.state, sharding)
+        else:
+            sim = _placed(sweep, model, list(points), layout.batch_size, sharding)
+            runner = Runner(sim.model, sim.params, sim.state, **options)
+        try:
+            runner.run_deposition(max_steps=sweep.options.max_steps or None)
+        except KeyboardInterrupt:
+            if "boundary" in record:
+                save(_Boundary(*record["boundary"]))
+            if bar is not None:
+                bar.close()
+            raise
+        except SimulationError as exc:
+            if bar is not None:
+                bar.close()
+            b = int(np.argmax(np.asarray(sh.to_host(runner.state.error)) != 0))
+            point = sh.pad_indices(points, layout.batch_size)[b]
+            raise SweepError(f"grid point {point} ({sweep.label(point)}): "
+                             f"{str(exc).split(': ', 1)[-1]}") from None
+        found = measure(runner.model, runner.params, runner.state)
+        part = _host_results(runner, len(points), found)
+        arrays.update({f"b{k}/{name}": v for name, v in part.items()})
+        meta["done"].append(k)
+        meta["wall_seconds"] += runner.wall_seconds
+        meta["slot_steps"] += int(layout.batch_size * runner.model.n_slots
+                                  * int(np.max(part["steps"])))
+        meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
+        model = model.with_capacity(*meta["capacity"])  # later batches start there
+        if sh.is_writer():
+            _write_parts(ppath, meta, arrays)
+            checkpoint.maybe_remove(cpath)
+    if bar is not None:
+        bar.close()
+
+    data = _assemble(arrays, layout)
+    if sh.is_writer():
+        _write(out_path, sweep, data, meta["wall_seconds"])
+        checkpoint.maybe_remove(cpath)
+        checkpoint.maybe_remove(ppath)
+    return SweepResult(str(out_path), data, meta["wall_seconds"], layout, devices,
+                       meta["slot_steps"], None if runner is None else runner.state)
+
+
+@dataclass
+class _Boundary:
+    """What checkpoint.save reads from a runner."""
+
+    model: object
+    params: object
+    state: object
+    wall_seconds: float
+    reallocations: int
+
+
+def _assemble(arrays: dict, layout: Layout) -> dict:
+    import numpy as np
+
+    names = sorted({k.split("/", 1)[1] for k in arrays})
+    data = {}
+    for name in names:
+        parts = [arrays[f"b{k}/{name}"] for k in range(len(layout.batches))]
+        data[name] = parts[0] if name.endswith(("_depth", "_bins")) else np.concatenate(parts)
+    return data
+
+
+def _write(path: str, sweep: Sweep, data: dict, wall_seconds: float):
+    from .io import write_result
+
+    measurements = {k.split("/", 1)[1]: v for k, v in data.items() if k.startswith("measure/")}
+    write_result(
+        path, config=sweep.text, aspect=[s.aspect_ratio for s in sweep.scenes],
+        bond=[s.bond_number for s in sweep.scenes], position=data["state/position"],
+        angle=data["state/angle"], active=data["state/active"], relaxed=data["relaxed"],
+        steps=data["steps"], dt=data["dt"], wall_seconds=wall_seconds,
+        width=[s.width for s in sweep.scenes], measurements=measurements)
+
+
+class _Progress:
+    """One line over the whole grid: grains fed, points finished, speed, elapsed time."""
+
+    def __init__(self, sweep: Sweep, layout: Layout, stream):
+        self.stream, self.layout = stream, layout
+        self.total = sum(s.n_grains for s in sweep.scenes)
+        self.n_points = sweep.n_points
+        self.grains = [s.n_grains for s in sweep.scenes]
+        self.t0 = time.perf_counter()
+        self.first = None
+
+    def __call__(self, runner, k: int, meta: dict):
+        import numpy as np
+
+        points = self.layout.batches[k]
+        s = runner.state
+        inserted = np.asarray(s.feed.inserted)[:len(points)]
+        done_now = np.asarray(s.feed.done)[:len(points)]
+        before = [i for j in meta["done"] for i in self.layout.batches[j]]
+        fed = int(inserted.sum()) + sum(self.grains[i] for i in before)
+        done = int(done_now.sum()) + len(before)
+        steps = int(np.max(np.asarray(s.step)))
+        if self.first is None:
+            self.first = (time.perf_counter(), steps)
+        rate = (steps - self.first[1]) / max(time.perf_counter() - self.first[0], 1e-9)
+        frac = fed / max(self.total, 1)
+        bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
+        self.stream.write(
+            f"\r[{bar}] batch {k + 1}/{len(self.layout.batches)}  grains {fed}/{self.total}  "
+            f"points done {done}/{self.n_points}  step {steps}  {rate:,.0f} steps/s  "
+            f"{time.perf_counter() - self.t0:,.0f} s   ")
+        self.stream.flush()
+
+    def close(self):
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+# ---- command line --------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .cli import _Parser
+
+    p = _Parser(prog="jaxdem sweep", description="Run a sweep file as batched depositions.")
+    p.add_argument("file", help="sweep file (TOML: [scene], [grid], [sweep])")
+    p.add_argument("--out", required=True, help="result file (HDF5, one row per grid point)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT.parts.npz / OUT.ckpt (same sweep file)")
+    p.add_argument("--max-batch", type=int, default=0, metavar="B",
+                   help="most points per batch (default: from the measured memory footprint)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (one process per host)")
+    return p
+
+
+def _on_sigterm(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    """``jaxdem sweep FILE --out RESULT.h5 [--resume] [--max-batch B]``; the exit status.
+
+    0 done, 1 a point blew up, 2 bad input (one line naming the field, nothing
+    compiled), 130 interrupted (checkpoint saved; continue with --resume).
+    """
+    from .cli import UsageError, check_output_file
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = build_parser().parse_args(argv)
+        if args.max_batch < 0:
+            raise ConfigError(f"max_batch (--max-batch): must be >= 1, got {args.max_batch}")
+        sweep = load_sweep(args.file)
+        check_output_file(args.out, "out")
+        if args.resume:
+            read_parts(parts_path(args.out), sweep)
+    except (UsageError, ConfigError) as exc:
+        print(f"jaxdem sweep: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+
+    import jax
+
+    if args.distributed:
+        jax.distributed.initialize()
+    from .errors import CapacityError
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        result = run_sweep(sweep, args.out, resume=args.resume, progress=not args.no_progress,
+                           max_batch=args.max_batch)
+    except KeyboardInterrupt:
+        print(f"jaxdem sweep: interrupted; continue with --resume ({parts_path(args.out)})",
+              file=sys.stderr)
+        return 130
+    except (SweepError, CapacityError) as exc:
+        print(f"jaxdem sweep: {exc}", file=sys.stderr)
+        return 1
+    except ConfigError as exc:
+        print(f"jaxdem sweep: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    if jax.process_index() == 0:
+        print(summary(sweep, result))
+    return 0
+
+
+def summary(sweep: Sweep, result: SweepResult) -> str:
+    """A table of the grid's main measurements and the run's speed."""
+    import numpy as np
+
+    d = result.data
+    keys = [("packing_fraction", "phi"), ("order", "S"), ("janssen_sigma_m", "sigma_m[N/m]"),
+            ("janssen_hs_over_w", "h_s/W")]
+    head = "".join(f"{k:>16}" for k in sweep.grid) + "".join(f"{h:>14}" for _, h in keys)
+    lines = [head + f"{'relaxed':>9}{'steps':>9}"]
+    for i in range(sweep.n_points):
+        row = "".join(f"{getattr(sweep.scenes[i], k)!s:>16}" for k in sweep.grid)
+        row += "".join(f"{float(d['measure/' + k][i]):>14.4g}" if 'measure/' + k in d
+                       else f"{'-':>14}" for k, _ in keys)
+        lines.append(row + f"{bool(d['relaxed'][i])!s:>9}{int(d['steps'][i]):>9}")
+    wall = result.wall_seconds
+    rate = result.slot_steps / wall if wall > 0 else math.nan
+    lines.append(f"{sweep.n_points} points in {len(result.layout.batches)} batch(es) of "
+                 f"{result.layout.batch_size} on {result.n_devices} device(s); "
+                 f"{wall:.1f} s integrating, {rate:,.0f} rod-steps/s (slots, padding included); "
+                 f"wrote {result.path}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

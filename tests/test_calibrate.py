@@ -1,0 +1,234 @@
+"""Differentiable calibration (jaxdem.calibrate, jaxdem.differentiable).
+
+Gradients of the restitution and sliding losses match central finite
+differences; both fits converge from a factor 3 away; gradients stay finite
+where contacts open and close and at the zero-distance branches of the
+geometry; checkpointing and scheduled rebuilds change memory, not numbers; a
+stale neighbour list is refused; the command line refuses bad input.
+
+Everything runs in float64 on short horizons with softened contacts, and the
+experiments share their compiled programs (same static model), so each
+program is compiled once per session.
+"""
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem import calibrate as C
+from jaxdem.differentiable import (StaleNeighborListError, check, required_skin, rollout,
+                                   segment_length)
+from jaxdem.model import Wall, prepare_configuration
+
+FD_STEP = 1e-4  # in log(parameter); float64
+FD_TOLERANCE = 0.01
+
+
+@pytest.fixture(scope="module")
+def restitution():
+    return C.restitution_experiment()
+
+
+@pytest.fixture(scope="module")
+def friction():
+    return C.friction_experiment()
+
+
+@pytest.fixture(scope="module")
+def restitution_reference(restitution):
+    """gamma_n giving e = 0.6, by bisection (forward runs only)."""
+    ev = C.bisection(restitution, 0.6, (1e3, 1e5), 1e-7)
+    assert abs(ev.observable - 0.6) < 1e-6
+    return ev.value
+
+
+@pytest.fixture(scope="module")
+def friction_target(friction):
+    """Sliding distance at mu = 0.5 [w]."""
+    ev = C.evaluate(friction, 0.5)
+    assert ev.valid  # at rest at the end of the horizon
+    coulomb = friction.info["coulomb_distance_at_mu_0_5_w"]
+    assert abs(ev.observable / coulomb - 1.0) < 0.02
+    return ev.observable
+
+
+def _relative_gap(ad, fd):
+    return abs(ad - fd) / abs(fd)
+
+
+# ---- 1. gradients against central finite differences ------------------------------
+
+
+@pytest.mark.parametrize("factor", [3.0, 1.0 / 3.0])
+def test_restitution_gradient_matches_finite_differences(restitution, restitution_reference,
+                                                         factor):
+    value = factor * restitution_reference
+    ev = C.evaluate(restitution, value, 0.6)
+    assert ev.valid  # the contact has opened: e is defined
+    fd = C.finite_difference(restitution, value, 0.6, FD_STEP)
+    assert abs(fd) > 1e-3
+    assert _relative_gap(ev.gradient, fd) < FD_TOLERANCE, (ev.gradient, fd)
+
+
+@pytest.mark.parametrize("mu", [1.5, 0.5 / 3.0])
+def test_sliding_gradient_matches_finite_differences(friction, friction_target, mu):
+    ev = C.evaluate(friction, mu, friction_target)
+    assert ev.valid
+    fd = C.finite_difference(friction, mu, friction_target, FD_STEP)
+    assert abs(fd) > 1e-3
+    assert _relative_gap(ev.gradient, fd) < FD_TOLERANCE, (ev.gradient, fd)
+
+
+# ---- 2. convergence from a factor 3 away ------------------------------------------
+
+
+@pytest.mark.parametrize("factor", [3.0, 1.0 / 3.0])
+def test_restitution_converges(restitution, restitution_reference, factor):
+    result = C.calibrate(restitution, 0.6, factor * restitution_reference, tolerance=0.01)
+    assert result.converged, result.method
+    assert abs(result.observable - 0.6) <= 0.01 * 0.6
+    # e(gamma_n) is monotone: the fit recovers the reference damping
+    assert abs(result.value / restitution_reference - 1.0) < 0.05
+    assert result.history["loss"][-1] < result.history["loss"][0]
+
+
+@pytest.mark.parametrize("factor", [3.0, 1.0 / 3.0])
+def test_friction_converges(friction, friction_target, factor):
+    result = C.calibrate(friction, friction_target, factor * 0.5, tolerance=0.02)
+    assert result.converged, result.method
+    assert abs(result.observable / friction_target - 1.0) <= 0.02
+    assert abs(result.value / 0.5 - 1.0) <= 0.02
+
+
+# ---- 3. finite gradients where contacts open and close, and at zero distance ------
+
+
+def _restitution_like(exp, position, angle, velocity):
+    """A two-rod state for the restitution program (same static model, so no compile)."""
+    sim = prepare_configuration(exp.scene, position, angle, velocity=velocity, gravity=False,
+                                dt=exp.info["dt_s"], extent=3.5)
+    assert sim.model == exp.sim.model
+    return dataclasses.replace(exp, sim=sim)
+
+
+@pytest.mark.parametrize("case", ["tips_touching", "vertex_touching_side", "vertex_on_core",
+                                  "parallel_touching", "crossing_cores"])
+def test_gradients_finite_at_contact_edge_cases(restitution, case):
+    v = 0.025  # m/s each
+    layouts = {
+        # tips exactly touching (a vertex-vertex slot at overlap 0, coincident slot points)
+        "tips_touching": ([[-1.0, 1.0], [1.0, 1.0]], [0.0, 0.0], [[v, 0], [-v, 0]]),
+        # a vertex exactly touching the other's side (T), surface gap 0
+        "vertex_touching_side": ([[0.0, -0.75], [0.0, 0.75]], [0.0, math.pi / 2],
+                                 [[0, v], [0, -v]]),
+        # a vertex exactly on the other core: zero distance, the sqrt(0) branch
+        "vertex_on_core": ([[0.0, -0.25], [0.0, 0.25]], [0.0, math.pi / 2], [[0, v], [0, -v]]),
+        # side by side, exactly touching, ends aligned (vertices project onto the ends)
+        "parallel_touching": ([[0.0, -0.5], [0.0, 0.5]], [0.0, 0.0], [[0, v], [0, -v]]),
+        # cores crossing at their centres (deep overlap, flagged, forces finite)
+        "crossing_cores": ([[0.0, 0.0], [0.0, 0.3]], [0.0, math.pi / 2], [[0, v], [0, -v]]),
+    }
+    exp = _restitution_like(restitution, *layouts[case])
+    ev = C.evaluate(exp, 3e3, 0.6, raise_errors=False)
+    assert np.isfinite(ev.loss) and np.isfinite(ev.gradient), (ev.loss, ev.gradient)
+    g = ev.final.grains
+    assert np.all(np.isfinite(np.asarray(g.position))) and np.all(np.isfinite(np.asarray(g.velocity)))
+
+
+def test_gradients_finite_at_rest_exactly_touching(restitution):
+    """Overlap exactly 0 for the whole horizon: the untaken sqrt branches everywhere."""
+    base = restitution.sim
+
+    def loss(log_gamma, mu, state):
+        p = base.params.replace(gamma_n=jnp.exp(log_gamma), mu=mu)
+        r = rollout(base.model, p, state, 20)
+        g = r.state.grains
+        return jnp.sum(g.position**2) + jnp.sum(g.velocity**2) + jnp.sum(g.angular_velocity**2)
+
+    at_rest = base.state.replace(grains=base.state.grains.replace(
+        velocity=jnp.zeros_like(base.state.grains.velocity)))
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(jnp.log(3e3), base.params.mu, at_rest)
+    leaves = [x for x in jax.tree_util.tree_leaves(grads) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def test_gradients_finite_while_wall_contacts_open_and_close(friction):
+    """A tilted rod dropped with one tip exactly on the wall surface rocks and bounces."""
+    scene, angle = friction.scene, 0.05
+    y = scene.radius + scene.half_length * math.sin(angle)
+    reach = 50.0 + scene.half_length
+    sim = prepare_configuration(scene, [[0.0, y]], [angle], velocity=[[0.02, -0.01]],
+                                walls=[Wall((-reach, -0.5), (reach, -0.5), 0.5,
+                                            scene.wall_cohesion)],
+                                gravity=True, dt=friction.info["dt_s"])
+    assert sim.model == friction.sim.model
+    exp = dataclasses.replace(friction, sim=sim)
+    ev = C.evaluate(exp, 0.5, 0.01)
+    assert np.isfinite(ev.loss) and np.isfinite(ev.gradient)
+
+
+# ---- the rollout itself -------------------------------------------------------------
+
+
+def test_checkpointing_and_rebuilds_change_nothing(restitution):
+    base = C.evaluate(restitution, 3e3, 0.6)
+    exp = dataclasses.replace(restitution, checkpoint_every=7, rebuild_every=3)
+    ev = C.evaluate(exp, 3e3, 0.6)
+    assert ev.observable == pytest.approx(base.observable, rel=1e-12)
+    assert ev.gradient == pytest.approx(base.gradient, rel=1e-9)
+
+
+def test_segment_length():
+    assert segment_length(10000, "sqrt") == 100
+    assert segment_length(100, None) is None
+    assert segment_length(100, 7, rebuild_every=3) == 9
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        segment_length(100, 0)
+
+
+def test_stale_list_is_refused(friction):
+    """The slide outruns a tiny skin: the rollout flags it and check() raises."""
+    params = friction.sim.params.replace(skin=jnp.asarray(1e-4, friction.sim.params.skin.dtype))
+    exp = dataclasses.replace(friction, sim=friction.sim._replace(params=params))
+    with pytest.raises(StaleNeighborListError, match="skin"):
+        C.evaluate(exp, 0.5)
+    skin = required_skin(friction.sim.params, friction.sim.state, friction.n_steps)
+    assert skin > friction.info["coulomb_distance_at_mu_0_5_w"]
+
+
+def test_rollout_refuses_depositions(restitution):
+    model = dataclasses.replace(restitution.sim.model, deposition=True)
+    with pytest.raises(ValueError, match="deposition"):
+        rollout(model, restitution.sim.params, restitution.sim.state, 3)
+
+
+# ---- command line -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["restitution", "--target", "1.5", "--out", "x"], "target"),
+    (["friction", "--initial", "-1", "--out", "x"], "initial"),
+    (["packing", "--grains", "1", "--out", "x"], "grains"),
+    (["restitution", "--out", "/proc/forbidden/x"], "out"),
+    (["bounce", "--out", "x"], "invalid choice"),
+])
+def test_cli_refuses_bad_input(argv, field, capsys):
+    assert C.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and field in err
+
+
+def test_cli_restitution_writes_report(tmp_path, restitution, restitution_reference):
+    out = tmp_path / "rest"
+    status = C.main(["restitution", "--target", "0.6", "--initial",
+                     str(3 * restitution_reference), "--out", str(out)])
+    assert status == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["converged"] and abs(summary["observable"] - 0.6) <= 0.006
+    assert summary["parameter"] == "gamma_n" and summary["scene"]["dtype"] == "float64"
+    assert (out / "loss_curve.png").stat().st_size > 1000

@@ -1,0 +1,95 @@
+"""Deposition under gravity: relaxed, inside the box, shallow overlaps, reproducible,
+and compiled once however many grains are fed in."""
+
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem.forces import contact_forces
+from jaxdem.model import prepare_deposition, prepare_depositions
+from jaxdem.runner import Runner, index
+from jaxdem.step import TRACES
+
+# Softened stiffness (dt follows the contact time) and stronger damping keep
+# these depositions to seconds; the protocol is the paper's otherwise.
+FAST = dict(k_n=1e1, gamma_t=1e3, insertion="surface", drop_height=2.0, feed_rate=4000.0,
+            relax_threshold=1e-4, max_relax_time=0.5, chunk_steps=2000)
+
+
+def deposit(scene):
+    sim = prepare_deposition(scene)
+    runner = Runner.from_simulation(sim, chunk_steps=scene.chunk_steps)
+    runner.run_deposition()
+    return runner
+
+
+def largest_overlap(runner):
+    params, state = index(runner.params, 0), index(runner.state, 0)
+    pair, wall = contact_forces(runner.model, params, state.grains, state.contacts)
+    return max(float(np.max(pair.overlap)), float(np.max(wall.overlap)))
+
+
+def check_packing(runner, scene):
+    g = index(runner.state.grains, 0)
+    active = np.asarray(g.active)
+    assert active.sum() == scene.n_grains
+    pos = np.asarray(g.position)[active]
+    assert np.all(np.isfinite(pos))
+    # every grain's centre inside the box, above the bottom
+    assert np.all(pos[:, 0] > 0) and np.all(pos[:, 0] < scene.box_width)
+    assert np.all(pos[:, 1] > 0)
+    assert largest_overlap(runner) < 0.01
+
+
+@pytest.mark.slow
+def test_d3_non_cohesive_relaxes_and_is_reproducible():
+    scene = jd.Scene(aspect_ratio=3.0, bond_number=0.0, n_grains=300, seed=7, **FAST)
+    first = deposit(scene)
+    assert bool(first.state.feed.relaxed[0]), "300 rods at d=3 did not relax"
+    check_packing(first, scene)
+    # grains settle into a pile at the bottom: the highest centre is well below the
+    # height a loose layer would reach (300 x 2.785 w^2 over a 60 w box at phi > 0.4)
+    top = float(np.max(np.asarray(first.state.grains.position[0, :, 1])))
+    assert top < 300 * scene.grain_area / (scene.box_width * 0.4) + scene.aspect_ratio
+
+
+def test_same_seed_same_final_state_bit_for_bit():
+    scene = jd.Scene(aspect_ratio=3.0, n_grains=40, seed=3, **FAST)
+    a, b = deposit(scene), deposit(scene)
+    np.testing.assert_array_equal(np.asarray(a.state.grains.position),
+                                  np.asarray(b.state.grains.position))
+    np.testing.assert_array_equal(np.asarray(a.state.grains.angle), np.asarray(b.state.grains.angle))
+    c = deposit(scene.replace(seed=4))
+    assert not np.array_equal(np.asarray(a.state.grains.position), np.asarray(c.state.grains.position))
+
+
+@pytest.mark.slow
+def test_d10_strongly_cohesive_relaxes_with_shallow_overlaps():
+    # paper stiffness: cohesion at Bo_g = 1e4 pulls grains into each other, and the
+    # material was chosen so that the equilibrium overlap stays below 1 % of w
+    scene = jd.Scene(aspect_ratio=10.0, bond_number=1e4, n_grains=40, seed=1,
+                     **{**FAST, "k_n": 1e3, "max_relax_time": 0.3})
+    runner = deposit(scene)
+    assert bool(runner.state.feed.relaxed[0])
+    check_packing(runner, scene)
+
+
+def test_step_traced_once_for_a_whole_deposition():
+    scene = jd.Scene(aspect_ratio=2.0, n_grains=23, seed=5, **{**FAST, "chunk_steps": 500})
+    sim = prepare_deposition(scene)
+    before = TRACES[sim.model]
+    runner = Runner.from_simulation(sim, chunk_steps=500)
+    runner.run_deposition()
+    assert int(runner.state.feed.inserted[0]) == 23
+    assert int(np.asarray(runner.steps)[0]) > 10 * 500  # many chunks, many insertions
+    assert TRACES[runner.model] - before == 1
+
+
+def test_points_of_a_batch_keep_their_own_parameters():
+    scenes = [jd.Scene(aspect_ratio=d, bond_number=b, n_grains=12, **FAST)
+              for d in (2.0, 3.0) for b in (0.0, 1e3)]
+    sim = prepare_depositions(scenes)
+    assert sim.state.grains.position.shape == (4, 12, 2)
+    np.testing.assert_allclose(np.asarray(sim.params.box_width), [40, 40, 60, 60])
+    assert sim.model.cohesion
+    np.testing.assert_allclose(np.asarray(sim.params.cohesion_acceleration)[[0, 2]], 0.0)

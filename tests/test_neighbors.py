@@ -1,0 +1,234 @@
+"""Neighbour lists (jaxdem.neighbors) against all-pairs search, the overflow and
+re-allocation path, and the rebuild branch of the batched step (float64)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem import Runner, Scene, Wall, prepare_configuration
+from jaxdem.forces import system_forces
+from jaxdem.geometry import Body, segment_distance
+from jaxdem.neighbors import brute_force_pairs, grain_bodies, wall_bodies
+from jaxdem.runner import index, stack
+from jaxdem.step import make_batched_step
+
+SKIN = 0.5
+SCENE = Scene(dtype="float64", aspect_ratio=3.0, skin=SKIN)
+BOX = 16.0
+WALLS = [Wall((-0.5, -0.5), (BOX + 0.5, -0.5)), Wall((-0.5, -0.5), (-0.5, BOX + 0.5)),
+         Wall((BOX + 0.5, -0.5), (BOX + 0.5, BOX + 0.5))]
+
+
+def random_packing(n=40, seed=0, max_overlap=1e-2):
+    """Random sequential addition of d = 3 rods in [0, BOX]^2 (area fraction ~0.44),
+    overlaps at most ``max_overlap``; many pairs within the skin, a few touching."""
+    rng = np.random.default_rng(seed)
+    a = SCENE.half_length
+    pos, ang = [], []
+    while len(pos) < n:
+        th = rng.uniform(0, np.pi)
+        reach = a * np.abs(np.array([np.cos(th), np.sin(th)])) + 0.5
+        p = rng.uniform(reach, BOX - reach)
+        if pos:
+            q = np.array(pos)
+            t = np.array(ang)
+            bi = Body(p[0], p[1], np.cos(th), np.sin(th), a, 0.5)
+            bj = Body(q[:, 0], q[:, 1], np.cos(t), np.sin(t), np.full(len(q), a), np.full(len(q), 0.5))
+            d = np.asarray(segment_distance(Body(*(jnp.asarray(v) for v in bi)),
+                                            Body(*(jnp.asarray(v) for v in bj))))
+            if np.min(d) < 1.0 - max_overlap:
+                continue
+        pos.append(p)
+        ang.append(th)
+    return np.array(pos), np.array(ang)
+
+
+def make(capacity=0, seed=0):
+    pos, ang = random_packing(seed=seed)
+    return prepare_configuration(SCENE.replace(neighbor_capacity=capacity), pos, ang, walls=WALLS,
+                                 extent=BOX + 2.0)
+
+
+def listed_pairs(model, contacts):
+    """Set of (i, j) in the list, j < N grains and N + w walls."""
+    nbr = np.asarray(contacts.neighbors)
+    empty = model.n_slots + model.n_walls
+    return {(i, int(j)) for i in range(nbr.shape[0]) for j in nbr[i] if j < empty}
+
+
+def brute_pairs(model, params, grains, skin=SKIN):
+    """All grain pairs and grain-wall pairs within ``R_i + R_j + skin``."""
+    n = model.n_slots
+    grains_pairs = np.asarray(brute_force_pairs(grains, skin))
+    out = {(i, j) for i, j in zip(*np.nonzero(grains_pairs))}
+    gb, wb = grain_bodies(grains), wall_bodies(params)
+    d = np.asarray(segment_distance(Body(*(f[:, None] for f in gb)), Body(*(f[None, :] for f in wb))))
+    cut = np.asarray(grains.radius)[:, None] + np.asarray(params.wall_r)[None, :] + skin
+    out |= {(i, n + w) for i, w in zip(*np.nonzero(d < cut))}
+    return out
+
+
+def all_pairs_forces(model, params, grains):
+    """Forces with every other grain and every wall listed (the brute-force reference)."""
+    n, nw = model.n_slots, model.n_walls
+    big = model.with_capacity(capacity=n - 1 + nw)
+    rows = [[j for j in range(n + nw) if j != i] for i in range(n)]
+    from jaxdem.neighbors import empty_contacts
+    c = empty_contacts(big, grains.position.dtype).replace(neighbors=jnp.asarray(rows, jnp.int32))
+    return system_forces(big, params, grains, c)
+
+
+def test_neighbour_list_equals_brute_force_on_random_packings():
+    for seed in (0, 1):
+        sim = make(capacity=64, seed=seed)
+        model, params, state = sim
+        assert not bool(state.contacts.overflow)
+        got = listed_pairs(model, state.contacts)
+        want = brute_pairs(model, params, state.grains)
+        assert got == want
+        assert len(want) > 4 * model.n_slots  # dense: several neighbours each
+        # the list is full: each grain pair in both rows
+        assert all((j, i) in got for i, j in got if j < model.n_slots)
+        # forces from the list equal the all-pairs forces, and there are contacts
+        f_list = system_forces(model, params, state.grains, state.contacts)
+        f_all = all_pairs_forces(model, params, state.grains)
+        np.testing.assert_allclose(np.asarray(f_list.force), np.asarray(f_all.force), rtol=1e-12,
+                                   atol=1e-18)
+        np.testing.assert_allclose(np.asarray(f_list.torque), np.asarray(f_all.torque), rtol=1e-12,
+                                   atol=1e-18)
+        contact = np.asarray(f_list.touching)
+        assert np.sum(contact > 0) > 0
+
+
+STEPS = 50
+
+
+def test_overflow_is_detected_reallocated_and_rerun():
+    """Capacity 2 overflows at the first build; the runner grows the list, re-runs
+    the chunk, and ends exactly where a run with a large list ends."""
+    small = make(capacity=2)
+    assert bool(small.state.contacts.overflow)
+    assert int(small.state.contacts.max_neighbors) > 2
+    r = Runner.from_simulation(small, chunk_steps=STEPS)
+    r.advance(STEPS)
+    assert r.reallocations > 0
+    assert r.model.capacity >= int(np.asarray(r.state.contacts.max_neighbors)[0])
+    ref = Runner.from_simulation(make(capacity=64), chunk_steps=STEPS)
+    ref.advance(STEPS)
+    assert ref.reallocations == 0
+    a, b = index(r.state, 0), index(ref.state, 0)
+    for name in ("position", "angle", "velocity", "angular_velocity"):
+        np.testing.assert_allclose(np.asarray(getattr(a.grains, name)),
+                                   np.asarray(getattr(b.grains, name)), rtol=1e-10, atol=1e-13)
+    # after re-allocation the list again equals the brute-force pairs
+    model, params = r.model, index(r.params, 0)
+    from jaxdem.neighbors import build
+    fresh = jax.jit(build, static_argnums=0)(model, params, a.grains, a.contacts)
+    assert not bool(fresh.overflow)
+    assert listed_pairs(model, fresh) == brute_pairs(model, params, a.grains)
+    fa = system_forces(model, params, a.grains, fresh)
+    fb = all_pairs_forces(model, params, a.grains)
+    np.testing.assert_allclose(np.asarray(fa.force), np.asarray(fb.force), rtol=1e-12, atol=1e-18)
+
+
+def test_cell_overflow_is_detected_and_reallocated():
+    sim = make(capacity=64)
+    model = sim.model.with_capacity(cell_capacity=1)
+    c = sim.state.contacts
+    sim = sim._replace(model=model, state=sim.state.replace(contacts=c.replace(
+        reference_ends=jnp.full_like(c.reference_ends, 1e9))))  # rebuild at the first step
+    r = Runner.from_simulation(sim, chunk_steps=STEPS)
+    r.advance(STEPS)
+    assert r.reallocations > 0 and r.model.cell_capacity > 1
+    ref = Runner.from_simulation(make(capacity=64), chunk_steps=STEPS)
+    ref.advance(STEPS)
+    np.testing.assert_allclose(np.asarray(r.state.grains.position), np.asarray(ref.state.grains.position),
+                               rtol=1e-10, atol=1e-13)
+
+
+def test_springs_follow_the_neighbour_across_a_rebuild():
+    """A rebuild reorders the list; each spring must stay with its (i, j) pair."""
+    sim = make(capacity=64)
+    model, params, state = sim
+    rng = np.random.default_rng(3)
+    c = state.contacts
+    springs = rng.normal(size=c.pair_spring.shape) * np.asarray(c.neighbors < model.n_slots + model.n_walls)[..., None]
+    c = c.replace(pair_spring=jnp.asarray(springs))
+    # reverse the order of each row's live entries, then rebuild
+    nbr = np.asarray(c.neighbors)
+    rev_n, rev_s = nbr.copy(), springs.copy()
+    empty = model.n_slots + model.n_walls
+    for i in range(nbr.shape[0]):
+        live = np.flatnonzero(nbr[i] < empty)
+        rev_n[i, live], rev_s[i, live] = nbr[i, live[::-1]], springs[i, live[::-1]]
+    shuffled = c.replace(neighbors=jnp.asarray(rev_n), pair_spring=jnp.asarray(rev_s))
+    from jaxdem.neighbors import build
+    fresh = jax.jit(build, static_argnums=0)(model, params, state.grains, shuffled)
+
+    def by_pair(contacts):
+        n_, s_ = np.asarray(contacts.neighbors), np.asarray(contacts.pair_spring)
+        return {(i, int(j)): tuple(s_[i, k]) for i in range(n_.shape[0])
+                for k, j in enumerate(n_[i]) if j < empty}
+
+    assert by_pair(fresh) == by_pair(c)
+    assert not np.array_equal(np.asarray(fresh.neighbors), rev_n)  # the order did change
+
+
+def _primitives(jaxpr):
+    return [e.primitive.name for e in jaxpr.eqns]
+
+
+def _contains(jaxpr, name):
+    """True if primitive ``name`` occurs anywhere inside ``jaxpr`` (sub-jaxprs included)."""
+    for e in jaxpr.eqns:
+        if e.primitive.name == name:
+            return True
+        for sub in jax.core.jaxprs_in_params(e.params):
+            if _contains(sub, name):
+                return True
+    return False
+
+
+def test_batched_rebuild_is_a_real_cond_not_a_select():
+    """In the scanned batched step (batch of 2) the rebuild sits behind a top-level
+    ``cond`` of the scan body; the list build (its ``sort``) runs only inside it."""
+    sims = [make(capacity=64, seed=s) for s in (0, 1)]
+    sim = stack(sims)
+    step = make_batched_step(sim.model)
+
+    def chunk(params, state):
+        return jax.lax.scan(lambda s, _: (step(params, s), None), state, None, length=3)[0]
+
+    closed = jax.make_jaxpr(chunk)(sim.params, sim.state)
+    scans = [e for e in closed.jaxpr.eqns if e.primitive.name == "scan"]
+    assert len(scans) == 1
+    body = scans[0].params["jaxpr"].jaxpr
+    top = _primitives(body)
+    assert "cond" in top
+    # the build (argsort of cell ids) is inside a cond branch, never at the top level
+    assert "sort" not in top
+    conds = [e for e in body.eqns if e.primitive.name == "cond"]
+    with_build = [e for e in conds if any(_contains(b.jaxpr, "sort") for b in e.params["branches"])]
+    assert len(with_build) == 1
+    branches = with_build[0].params["branches"]
+    assert sum(_contains(b.jaxpr, "sort") for b in branches) == 1  # the other branch keeps the list
+    # and the predicate is one scalar for the whole batch (not a per-scene select)
+    pred = with_build[0].invars[0]
+    assert pred.aval.shape == ()
+
+
+def test_needs_rebuild_when_an_end_moves_half_the_skin():
+    from jaxdem.neighbors import needs_rebuild
+    sim = make(capacity=64)
+    g, c = sim.state.grains, sim.state.contacts
+    assert not bool(needs_rebuild(g, c, SKIN))
+    # rotating grain 0 about its centre moves its ends by a * dtheta
+    a = SCENE.half_length
+    for dth, expected in ((0.49 * SKIN / a, False), (0.51 * SKIN / a, True)):
+        moved = g.replace(angle=g.angle.at[0].add(dth))
+        ends_move = 2 * a * math.sin(dth / 2)
+        assert (ends_move > SKIN / 2) == expected
+        assert bool(needs_rebuild(moved, c, SKIN)) == expected
