@@ -197,7 +197,7 @@ def _use_compilation_cache():
 
 # ---- the elastic gas (energy drift) -------------------------------------------------------
 
-GAS = dict(n=16, box=40.0, speed=1000.0, duration=0.03)  # speed [w/s], duration [s]
+GAS = dict(n=16, box=40.0, speed=1000.0, duration=0.05)  # speed [w/s], duration [s]
 GAS_FRACTIONS = (3, 5, 10, 20, 50, 100)
 
 
@@ -301,10 +301,20 @@ def load_runs(path=RUNS) -> dict:
     return runs
 
 
+def _cost(spec) -> float:
+    """Rough relative cost, to run cheap settings first (failures show early)."""
+    if spec["group"] == "gas":
+        return 0.0
+    import jaxdem as jd
+
+    scene = jd.Scene(**spec["scene"])
+    return scene.n_grains ** 1.5 / jd.time_step(scene).dt
+
+
 def run_all(specs, path=RUNS):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     done = load_runs(path)
-    for spec in specs:
+    for spec in sorted(specs, key=_cost):
         if spec["name"] in done:
             continue
         t0 = time.perf_counter()

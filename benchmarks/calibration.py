@@ -65,7 +65,7 @@ def child(args) -> dict:
     def loss(log_mu, params, state):
         p = params.replace(mu=jnp.exp(log_mu))
         r = rollout(sim.model, p, state, args.steps, checkpoint_every=ckpt, rebuild_every=20)
-        return C._packing_observable(p, state, r.state)[0], r.stale
+        return C.proxy_volume_fraction(p, state, r.state)[0], r.stale
 
     fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
     x = jnp.asarray(math.log(0.5), sim.params.mu.dtype)

@@ -10,7 +10,8 @@ in ``aux``). Inactive slots have zero force and stay where they are.
 - ``gear``: Gear fifth-order predictor-corrector for second-order equations
   (Allen & Tildesley), the paper's scheme, with the coefficient ``3/20`` for
   velocity-dependent forces. ``Grains.higher`` holds the scaled third to fifth
-  derivatives ``dt^k/k! d^k q/dt^k`` of ``q = (x, y, angle)``.
+  derivatives ``dt^k/k! d^k q/dt^k`` of ``q = (x, y, angle)``; :func:`gear_start`
+  sets them from the forces at a fresh start (zeros cost the method its order).
 """
 
 from __future__ import annotations
@@ -60,6 +61,46 @@ def gear_init(grains: Grains) -> Grains:
     """Zero higher derivatives (a fresh start of the predictor-corrector)."""
     n = grains.angle.shape[0]
     return grains.replace(higher=jnp.zeros((n, 3, 3), grains.position.dtype))
+
+
+def gear_start(force_fn, dt, grains: Grains) -> Grains:
+    """Higher derivatives for a fresh Gear start, from two extra force evaluations.
+
+    Zero third to fifth derivatives (:func:`gear_init`) are a start-up error of
+    order ``dt^4`` in the scaled fourth derivative, which caps the global order
+    of the method at about 3.5. Here ``q^(3) = (a_+ - a_-) / 2h`` and ``q^(4) =
+    (a_+ - 2 a_0 + a_-) / h^2`` with ``h = dt``, ``a_0`` the current acceleration
+    (``grains.acceleration``, set beforehand) and ``a_+-`` the accelerations at
+    the Taylor states ``q +- h v + h^2 a_0 / 2``, ``v +- h a_0``; ``q^(5)`` is
+    left at 0. The start-up error is then ``O(dt^5)`` and the method keeps its
+    order (a contact opening or closing within ``dt`` of the start spoils the
+    estimate for a few steps, as any non-smooth force does).
+
+    Args:
+        force_fn: ``(grains, h) -> (force (N, 2), torque (N,))`` at a state ``h``
+            seconds away (tangential springs advanced by ``v_t h``).
+        dt: the time step [s].
+        grains: with accelerations at the current state.
+    Returns:
+        ``grains`` with ``higher`` set.
+    """
+    act = grains.active
+    q = jnp.concatenate([grains.position, grains.angle[:, None]], axis=1)
+    v = jnp.concatenate([grains.velocity, grains.angular_velocity[:, None]], axis=1)
+    a0 = jnp.concatenate([grains.acceleration, grains.angular_acceleration[:, None]], axis=1)
+
+    def acceleration_at(h):
+        qh, vh = q + h * v + 0.5 * h * h * a0, v + h * a0
+        moved = grains.replace(position=qh[:, :2], angle=qh[:, 2], velocity=vh[:, :2],
+                               angular_velocity=vh[:, 2])
+        lin, ang = _accelerations(moved, *force_fn(moved, h))
+        return jnp.concatenate([lin, ang[:, None]], axis=1)
+
+    a_plus, a_minus = acceleration_at(dt), acceleration_at(-dt)
+    r3 = dt**2 / 12.0 * (a_plus - a_minus)  # dt^3/3! q^(3)
+    r4 = dt**2 / 24.0 * (a_plus - 2.0 * a0 + a_minus)  # dt^4/4! q^(4)
+    higher = jnp.stack([r3, r4, jnp.zeros_like(r3)], axis=1)
+    return grains.replace(higher=jnp.where(act[:, None, None], higher, 0.0))
 
 
 def gear(force_fn, params, grains: Grains):

@@ -29,7 +29,7 @@ load_balance               (B,)         (bottom load + side-wall friction) / wei
 bottom_load_fraction       (B,)         bottom load / weight
 wall_friction_fraction     (B,)         side-wall vertical force / weight
 max_force_residual         (B,)         max over grains of ``|F_net| / (m g)``
-max_torque_residual        (B,)         max of ``|T| / (m g L / 2)`` = ``A |s_xy - s_yx| / (m g L/2)``
+max_torque_residual        (B,)         max of ``|T| / (m g L / 2)``, ``T = -A (s_xy - s_yx)``
 stress_asymmetry           (B,)         ``sum A |s_xy - s_yx| / sum A |sigma|_F``
 surface_height             (B,)         mean free-surface height [w]
 y_max                      (B,)         highest grain top [w]

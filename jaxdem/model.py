@@ -109,7 +109,8 @@ def time_step(scene: Scene) -> TimeStep:
 
 
 def default_capacity(scene: Scene) -> int:
-    return scene.neighbor_capacity or int(8 + math.ceil(scene.aspect_ratio))
+    """Neighbours per grain before anything is measured (the list grows on overflow)."""
+    return scene.neighbor_capacity or (10 if scene.aspect_ratio < 4 else 12)
 
 
 def _cell_capacity(cell, area):
@@ -328,8 +329,19 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
         grains = integrators.gear_init(grains)
     state = _initial_state(model, grains, scene.seed, dtype)
     # compiled: op-by-op dispatch of these two costs ~20 s per new grain count
-    state = state.replace(contacts=_build_jit(model, params, grains, state.contacts))
-    return Simulation(model, params, _with_accelerations_jit(model, params, state))
+    contacts = _build_jit(model, params, grains, state.contacts)
+    if not scene.neighbor_capacity:
+        # size the list from the measured occupancy plus a margin (it grows on overflow)
+        need = int(math.ceil(1.25 * int(contacts.max_neighbors))) + 2
+        if need != model.capacity:
+            model = model.with_capacity(capacity=need)
+            state = _initial_state(model, grains, scene.seed, dtype)
+            contacts = _build_jit(model, params, grains, state.contacts)
+    state = state.replace(contacts=contacts)
+    state = _with_accelerations_jit(model, params, state)
+    if scene.integrator == "gear":
+        state = _gear_start_jit(model, params, state)
+    return Simulation(model, params, state)
 
 
 def with_accelerations(model: Model, params: Params, state: SimState) -> SimState:
@@ -345,3 +357,16 @@ def with_accelerations(model: Model, params: Params, state: SimState) -> SimStat
 
 _build_jit = jax.jit(build, static_argnums=0)
 _with_accelerations_jit = jax.jit(with_accelerations, static_argnums=0)
+
+
+def gear_start(model: Model, params: Params, state: SimState) -> SimState:
+    """Higher derivatives of the Gear integrator from the forces (after accelerations)."""
+    def force_fn(grains, h):
+        f = system_forces(model, params.replace(dt=jnp.asarray(h, params.dt.dtype)), grains,
+                          state.contacts)
+        return f.force, f.torque
+
+    return state.replace(grains=integrators.gear_start(force_fn, params.dt, state.grains))
+
+
+_gear_start_jit = jax.jit(gear_start, static_argnums=0)

@@ -7,8 +7,9 @@ axis is ``w / 10`` or finer); the cells whose centre lies inside the stadium
 are kept and rescaled so that every grain's samples add up to its exact area
 ``A = 4 a R + pi R^2``. The area a grain puts into a region is then the weight
 of its samples inside the region, exact up to one sample spacing at the region's
-edges. Overlapping grains count their common lens twice: at the overlaps of a
-relaxed packing (< 1 % of ``w``) a lens is below 1e-3 of a grain's area.
+edges. Overlapping grains count their common area twice: a contact of overlap
+``delta`` adds at most ``delta * 2a`` (face to face), a fraction ``delta / w`` of
+a rod's area, so below 1e-3 at the overlaps of a settled packing (< 1e-3 w).
 
 Regions (all lengths in widths ``[w]``, ``L`` the largest grain length
 ``2 (a + R)`` among active grains, ``W`` the box width, walls' inner faces at
@@ -81,7 +82,8 @@ def grain_length(grains: Grains):
 
 def grain_tops(grains: Grains):
     """Highest point of each grain ``y + a |sin theta| + R`` [w], shape (N,)."""
-    return grains.position[:, 1] + grains.half_length * jnp.abs(jnp.sin(grains.angle)) + grains.radius
+    lift = grains.half_length * jnp.abs(jnp.sin(grains.angle)) + grains.radius
+    return grains.position[:, 1] + lift
 
 
 def column_tops(grains: Grains, box_width, n_columns: int = 20):

@@ -126,6 +126,19 @@ def _save(fig: Figure, out_dir: str, name: str) -> str:
 
 def fig_packing(data: dict, out_dir: str) -> str:
     """Fig. 1: final packings coloured by orientation (up to ``MAX_SNAPSHOTS`` scenes)."""
+    return _save(packing_figure(data), out_dir, "fig1_packing.png")
+
+
+def snapshot(result_path: str, png_path: str) -> str:
+    """Fig. 1 of a result file written to ``png_path`` (the CLI's progress snapshots)."""
+    fig = packing_figure(read_for_plot(result_path))
+    FigureCanvasAgg(fig)
+    fig.savefig(png_path, dpi=120)
+    return png_path
+
+
+def packing_figure(data: dict) -> Figure:
+    """The figure of :func:`fig_packing` (stadia coloured by orientation, walls in grey)."""
     aspect, bond = data["aspect"], data["bond"]
     members = _order(aspect, bond)
     if len(members) > MAX_SNAPSHOTS:  # spread the choice over the sweep
@@ -150,8 +163,9 @@ def fig_packing(data: dict, out_dir: str) -> str:
     collection = None
     for ax, b in zip(axes, members):
         polys, ang = polygons[b]
+        edge = 0.15 * min(1.0, math.sqrt(1000.0 / max(len(polys), 1)))  # thin for big piles
         collection = PolyCollection(polys, array=ang, cmap="twilight", clim=(0.0, np.pi),
-                                    edgecolors="k", linewidths=0.15)
+                                    edgecolors="k", linewidths=edge)
         ax.add_collection(collection)
         width = data["box_width"][b]
         top = float(np.max(polys[..., 1])) if polys.size else 1.0
@@ -169,7 +183,7 @@ def fig_packing(data: dict, out_dir: str) -> str:
         bar = fig.colorbar(collection, ax=list(axes), shrink=0.8)
         bar.set_ticks(_PI_TICKS[0][::2], labels=_PI_TICKS[1][::2])
         bar.set_label(r"orientation $\theta$ [rad]")
-    return _save(fig, out_dir, "fig1_packing.png")
+    return fig
 
 
 def fig_density_profiles(data: dict, out_dir: str) -> str:

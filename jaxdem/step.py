@@ -88,12 +88,22 @@ def make_rebuild(model: Model):
 def make_batched_step(model: Model):
     """``batched_step(params, state)`` over a leading batch axis ``B``."""
     step = jax.vmap(make_step(model))
-    rebuild = jax.vmap(make_rebuild(model))
     insert = jax.vmap(lambda p, s: deposition.insert(model, p, s))
     keep = lambda p, s: s  # noqa: E731
 
     def need(params, state):
         return needs_rebuild(state.grains, state.contacts, params.skin)
+
+    def rebuild_own(params, state):
+        # every scene keeps its own rebuild schedule (the one it has alone), so a
+        # scene's trajectory does not depend on the rest of the batch, bit for bit
+        fresh = build(model, params, state.grains, state.contacts)
+        stale = need(params, state)
+        contacts = jax.tree_util.tree_map(lambda new, old: jnp.where(stale, new, old), fresh,
+                                          state.contacts)
+        return state.replace(contacts=contacts)
+
+    rebuild = jax.vmap(rebuild_own)
 
     def batched_step(params: Params, state: SimState) -> SimState:
         if model.deposition:

@@ -7,6 +7,9 @@ A sweep file (TOML) has three tables::
     [grid]             # lists; the grid is their Cartesian product, first key slowest
     aspect_ratio = [2, 3, 5, 10]
     bond_number = [0, 1e3, 1e4]
+    [grid.zip]         # optional: lists of one length that vary together: one axis,
+                       # the slowest of the product
+    n_grains = ...
     [sweep]            # optional run options (SweepOptions)
     max_batch = 0
 
@@ -85,7 +88,7 @@ class Sweep:
     """A parsed sweep: the grid points as validated scenes, in grid order."""
 
     scenes: tuple  # (P,) Scene
-    grid: dict  # name -> tuple of values, in file order
+    grid: dict  # name -> tuple of values of every grid key, in file order (zip included)
     shared: dict  # [scene] fields
     options: SweepOptions
     text: str  # the TOML text (the result's ``config``)
@@ -138,10 +141,10 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
             raise ConfigError(f"{where}: '{key}' must be a table [{key}]")
     shared = coerce_fields(Scene, data.get("scene", {}), f"{where} [scene]")
     options = SweepOptions(**coerce_fields(SweepOptions, data.get("sweep", {}), f"{where} [sweep]"))
-    grid = _parse_grid(data.get("grid", {}), shared, where)
+    axes = _parse_grid(data.get("grid", {}), shared, where)
+    grid = {k: v for axis in axes for k, v in axis.items()}
     scenes = []
-    for combo in itertools.product(*grid.values()):
-        point = dict(zip(grid, combo))
+    for point in grid_points(axes):
         try:
             scenes.append(Scene(**shared, **point))
         except ConfigError as exc:
@@ -152,25 +155,62 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
     return sweep
 
 
-def _parse_grid(table: dict, shared: dict, where: str) -> dict:
+def _parse_grid(table: dict, shared: dict, where: str) -> list:
+    """Grid axes: a plain list is one axis; ``[grid.zip]`` lists of equal length
+    vary together as one axis (e.g. ``n_grains`` following ``aspect_ratio``)."""
     if not table:
         raise ConfigError(f"{where} [grid]: empty grid (give lists, e.g. aspect_ratio = [2, 3])")
-    grid = {}
+    axes, seen = [], set()
     for key, values in table.items():
-        name = f"grid.{key}"
-        if not isinstance(values, list):
-            raise ConfigError(f"{where}: {name}: expected a list of values, got {values!r}")
-        if not values:
-            raise ConfigError(f"{where}: {name}: empty list")
-        if key in shared:
-            raise ConfigError(f"{where}: {name}: also set in [scene]")
-        coerced = [coerce_fields(Scene, {key: v}, f"{where} [grid]")[key] for v in values]
-        if len(set(coerced)) != len(coerced):
-            raise ConfigError(f"{where}: {name}: a value is listed twice")
-        if key in SHARED_ONLY and len(coerced) > 1:
-            raise ConfigError(f"{where}: {name}: one value per sweep (set it in [scene])")
-        grid[key] = tuple(coerced)
-    return grid
+        if key == "zip":
+            if not isinstance(values, dict) or not values:
+                raise ConfigError(f"{where}: grid.zip: expected a table of lists")
+            group = {k: _grid_list(f"grid.zip.{k}", k, v, shared, where, unique=False)
+                     for k, v in values.items()}
+            lengths = {k: len(v) for k, v in group.items()}
+            if len(set(lengths.values())) > 1:
+                raise ConfigError(f"{where}: grid.zip: lists differ in length {lengths}")
+            if len(set(zip(*group.values()))) != next(iter(lengths.values())):
+                raise ConfigError(f"{where}: grid.zip: a combination is listed twice")
+        else:
+            group = {key: _grid_list(f"grid.{key}", key, values, shared, where, unique=True)}
+        for k in group:
+            if k in seen:
+                raise ConfigError(f"{where}: grid.{k}: listed twice in [grid]")
+            seen.add(k)
+        axes.append(group)
+    return sorted(axes, key=lambda axis: not _is_zip(axis, table))
+
+
+def _is_zip(axis: dict, table: dict) -> bool:
+    return isinstance(table.get("zip"), dict) and next(iter(axis)) in table["zip"]
+
+
+def _grid_list(name: str, key: str, values, shared: dict, where: str, unique: bool) -> tuple:
+    if not isinstance(values, list):
+        raise ConfigError(f"{where}: {name}: expected a list of values, got {values!r}")
+    if not values:
+        raise ConfigError(f"{where}: {name}: empty list")
+    if key in shared:
+        raise ConfigError(f"{where}: {name}: also set in [scene]")
+    coerced = [coerce_fields(Scene, {key: v}, f"{where} [grid]")[key] for v in values]
+    if unique and len(set(coerced)) != len(coerced):
+        raise ConfigError(f"{where}: {name}: a value is listed twice")
+    if key in SHARED_ONLY and len(set(coerced)) > 1:
+        raise ConfigError(f"{where}: {name}: one value per sweep (set it in [scene])")
+    return tuple(coerced)
+
+
+def grid_points(axes: list) -> list:
+    """The grid's points as ``{field: value}`` dicts: the Cartesian product of the
+    axes (the ``zip`` axis first, then the lists in file order), the first slowest."""
+    points = []
+    for combo in itertools.product(*[range(len(next(iter(a.values())))) for a in axes]):
+        point = {}
+        for axis, i in zip(axes, combo):
+            point.update({k: v[i] for k, v in axis.items()})
+        points.append(point)
+    return points
 
 
 def _check_points(sweep: Sweep):

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from jaxdem import calibrate as C
-from jaxdem.differentiable import (StaleNeighborListError, check, required_skin, rollout,
+from jaxdem.differentiable import (StaleNeighborListError, required_skin, rollout,
                                    segment_length)
 from jaxdem.model import Wall, prepare_configuration
 

@@ -103,4 +103,5 @@ def test_float64_exact_and_eager_equals_jit():
         assert float(fit.hs) == pytest.approx(2.2, rel=1e-8)
         noisy = jnp.asarray(_profiles(4800.0, 2.2, 0.01, 1, seed=9)[0])
         a, b = _fit_eager(x, noisy), jax.jit(_fit_eager)(x, noisy)
-        assert float(a.hs) == pytest.approx(float(b.hs), rel=1e-9)
+        # the minimum is flat: its position is known to ~sqrt(eps) of the cost
+        assert float(a.hs) == pytest.approx(float(b.hs), rel=1e-7)

@@ -71,7 +71,8 @@ def test_vmap_equals_one_at_a_time():
     rng = np.random.default_rng(3)
     angle = jnp.asarray(rng.uniform(0, np.pi, (3, 64)), jnp.float32)
     active = jnp.asarray(rng.uniform(size=(3, 64)) < 0.8)
-    hist = jax.jit(jax.vmap(lambda a, m: orientation.orientation_histogram(a, m, N_BINS)))(angle, active)
+    hist_fn = jax.vmap(lambda a, m: orientation.orientation_histogram(a, m, N_BINS))
+    hist = jax.jit(hist_fn)(angle, active)
     order = jax.jit(jax.vmap(orientation.order_parameter))(angle, active)
     for b in range(3):
         np.testing.assert_allclose(hist[b], orientation_histogram(angle[b], active[b], N_BINS),

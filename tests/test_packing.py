@@ -97,7 +97,8 @@ def test_tilted_lattice_matches_grid_sampling_with_contains_point():
     (area,), _ = covered_areas(grains, jnp.asarray(rect[None], jnp.float32),
                                jnp.asarray([0.0, 34.0]), jnp.asarray([0.0, 28.0]), 4, 32)
     h = 0.05
-    gx, gy = np.meshgrid(np.arange(rect[0] + h / 2, rect[1], h), np.arange(rect[2] + h / 2, rect[3], h))
+    gx, gy = np.meshgrid(np.arange(rect[0] + h / 2, rect[1], h),
+                         np.arange(rect[2] + h / 2, rect[3], h))
     inside = np.zeros(gx.shape, bool)
     for k in range(len(pos)):
         inside |= np.asarray(contains_point(gx, gy, pos[k, 0], pos[k, 1], ang[k], half[k], 0.5))

@@ -107,3 +107,11 @@ def test_stadium_outline_is_the_grain():
     x, y = poly[:, 0], poly[:, 1]
     area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     assert area == pytest.approx(2.0 + np.pi / 4, rel=2e-2)
+
+
+def test_snapshot_writes_one_png(tmp_path):
+    from jaxdem.plot import snapshot
+
+    path = write_small_result(str(tmp_path / "r.h5"), aspects=(2.0,), bonds=(0.0,))
+    out = snapshot(path, str(tmp_path / "snap.png"))
+    assert open(out, "rb").read(8) == PNG_MAGIC

@@ -114,6 +114,17 @@ def test_parallel_rods_touch_once_per_pair():
     assert np.asarray(grain).tolist() == [1, 1] and np.asarray(walls).tolist() == [0, 0]
 
 
+def test_contacts_in_the_stack(relaxed):
+    state, pair, (grain, walls) = relaxed[1], relaxed[4], relaxed[5]
+    slots = np.asarray(jnp.sum(pair.touching, axis=-1))  # (N, K) touching slots per pair
+    assert np.asarray(grain).tolist() == np.sum(slots > 0, axis=1).tolist()
+    # a middle-row rod: two rods below and two above, one contact each
+    row2 = [k for k in range(len(grain)) if abs(float(state.grains.position[k, 1]) - 2.51) < 0.1
+            and float(state.grains.half_length[k]) > 0]
+    assert row2 and all(int(grain[k]) == 4 for k in row2)
+    assert all(int(walls[k]) == 0 for k in row2)
+
+
 def test_principal_histogram_and_directions():
     # vertical major compression in most grains, horizontal in some, one unstressed grain
     s_vert = np.array([[1.0, 0.0], [0.0, 3.0]])
@@ -181,15 +192,16 @@ def relaxed():
     def analyse(params, state):
         pair, wall = forces_now(model, params, state.grains, state.contacts)
         sigma = grain_stress(state.grains, pair, wall)
-        return sigma, load_balance(model, params, state.grains, pair, wall)
+        counts = contact_counts(pair, wall, state.grains.active)
+        return sigma, load_balance(model, params, state.grains, pair, wall), pair, counts
 
     p, s = index(runner.params, 0), index(runner.state, 0)
-    sigma, balance = analyse(p, s)
-    return p, s, np.asarray(sigma, np.float64), jax.device_get(balance)
+    sigma, balance, pair, counts = analyse(p, s)
+    return p, s, np.asarray(sigma, np.float64), jax.device_get(balance), pair, counts
 
 
 def test_relaxed_pile_is_in_equilibrium(relaxed):
-    params, state, sigma, balance = relaxed
+    params, state, sigma, balance = relaxed[:4]
     active = np.asarray(state.grains.active)
     assert np.all(balance.force_residual[active] < 1e-2)  # |F_net| / m g
     assert np.all(balance.torque_residual[active] < 1e-2)  # |T| / (m g L / 2)
@@ -200,7 +212,7 @@ def test_relaxed_pile_is_in_equilibrium(relaxed):
 
 
 def test_relaxed_grain_stresses_are_symmetric_within_their_residual(relaxed):
-    params, state, sigma, balance = relaxed
+    params, state, sigma, balance = relaxed[:4]
     g = state.grains
     area = np.asarray(grain_areas(g), np.float64)
     mg = np.asarray(g.mass, np.float64) * float(params.gravity)

@@ -1,7 +1,7 @@
 """Sweeps (jaxdem.sweep): a vmapped grid equals its points run alone, sharding
 changes nothing, a killed sweep resumes to the same result, bad files are refused.
 
-The grid is sweeps/tiny.toml (4 points: d in {2, 3} x Bo_g in {0, 1e3}, 48
+The grid is sweeps/tiny.toml (4 points: d in {2, 3} x Bo_g in {0, 1e3}, 40
 grains each). One straight-through run of it (module fixture) is the reference
 for every comparison, so the file compiles: the batch chunk and measurement
 (B = 4), a B = 1 chunk on the grid's static model (shared by the four points
@@ -33,8 +33,8 @@ CACHE = os.path.join(ROOT, ".pytest_cache", "jax")
 
 # float32 positions in widths of a pile ~20 w tall: summation order may differ
 # between the batched and the single programs (neighbour slots, rebuild times)
-ATOL = {"float32": 2e-4, "float64": 1e-9}
-RTOL = {"float32": 1e-4, "float64": 1e-9}
+ATOL = {"float32": 2e-4, "float64": 1e-8}
+RTOL = {"float32": 1e-4, "float64": 1e-8}
 
 
 def _snapshot(state):
@@ -105,8 +105,8 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
     # the measurement is per scene) equal the sweep's
     alone = stack([_as_sim(r) for r in singles])
     found = {k: np.asarray(v) for k, v in measure(alone.model, alone.params, alone.state).items()}
-    assert np.all(np.isfinite(data["measure/packing_fraction"]))
     assert np.all(np.isfinite(data["measure/order"]))
+    assert np.all(np.isfinite(data["measure/coordination"]))
     for key, value in found.items():
         stored = data["measure/" + key]
         if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
@@ -115,19 +115,21 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
             np.testing.assert_allclose(stored, value, rtol=1e-3, atol=1e-5 * (
                 1.0 + np.nanmax(np.abs(value), initial=0.0)), equal_nan=True, err_msg=key)
 
-    # one point exactly as `jaxdem deposit` runs it: its own (smaller) static model
-    scene = tiny.scenes[0]
-    own_model = prepare_deposition(scene)
-    assert own_model.model != model  # no cohesion traced, smaller lists and grid
-    runner = Runner.from_simulation(own_model, chunk_steps=tiny.chunk_steps)
+    # one point exactly as `jaxdem deposit` runs it: its own static model (a
+    # smaller cell grid and cell table than the grid's, which d = 3 sets)
+    point = 1
+    scene = tiny.scenes[point]
+    own = prepare_deposition(scene)
+    assert own.model.grid_shape != model.grid_shape
+    assert own.model.cell_capacity != model.cell_capacity
+    runner = Runner.from_simulation(own, chunk_steps=tiny.chunk_steps)
     runner.run_deposition()
-    assert int(runner.steps[0]) == int(data["steps"][0])
-    act = data["state/active"][0]
+    assert int(runner.steps[0]) == int(data["steps"][point])
+    act = data["state/active"][point]
     assert np.array_equal(np.asarray(runner.state.grains.active[0]), act)
-    _assert_close(np.asarray(runner.state.grains.position[0])[act],
-                  data["state/position"][0][act], dtype, "alone: position")
-    _assert_close(np.asarray(runner.state.grains.angle[0])[act], data["state/angle"][0][act],
-                  dtype, "alone: angle")
+    for key in ("position", "angle"):
+        _assert_close(np.asarray(getattr(runner.state.grains, key)[0])[act],
+                      data["state/" + key][point][act], dtype, f"alone: {key}")
 
 
 def _as_sim(runner):
