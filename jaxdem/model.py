@@ -117,17 +117,42 @@ def _cell_capacity(cell, area):
     return int(math.ceil(1.5 * cell * cell / area)) + 4
 
 
+def float32_spacing(top: float) -> float:
+    """Distance between neighbouring float32 numbers near ``top`` [w]."""
+    return 2.0 ** (math.floor(math.log2(max(top, 1.0))) - 23)
+
+
+def resting_overlap(scene: Scene) -> float:
+    """Overlap under one grain's weight, ``(m g / k_n)^(2/3)`` [w]."""
+    mass, _, _ = grain_constants(scene)
+    return (mass * (scene.gravity / scene.width) / (scene.k_n * math.sqrt(scene.width))) ** (2 / 3)
+
+
 def check_precision(scene: Scene, top: float):
-    """float32 must resolve overlaps and the cohesion range at the top of the box."""
+    """float32 must resolve overlaps and the cohesion range at the top of the box.
+
+    Refuses (``ConfigError``) a float32 scene whose coordinate spacing at the top
+    of the box exceeds a quarter of the cohesion range, or 1e-4 w. Warns when the
+    spacing exceeds a twentieth of the resting overlap under one grain's weight:
+    the packing geometry is then fine, but the static contact forces (stresses,
+    force balance) are not resolved.
+    """
     if scene.dtype != "float32":
         return
-    spacing = 2.0 ** (math.floor(math.log2(max(top, 1.0))) - 23)
+    spacing = float32_spacing(top)
     need = scene.cohesion_range / 4.0 if scene.bond_number > 0 else 1e-4
     if spacing > need:
         raise ConfigError(
             f"dtype: float32 spacing {spacing:.2g} w at height {top:.0f} w cannot resolve "
             f"{'the cohesion range' if scene.bond_number > 0 else 'overlaps'} "
             f"({need:.2g} w); use dtype = \"float64\"")
+    rest = resting_overlap(scene)
+    if spacing > rest / 20.0:
+        warnings.warn(
+            f"dtype: float32 spacing {spacing:.2g} w at height {top:.0f} w is above 1/20 of the "
+            f"resting overlap {rest:.2g} w: positions and packing are resolved, contact forces "
+            "and stresses are not; use dtype = \"float64\" for stress measurements",
+            RuntimeWarning, stacklevel=3)
 
 
 def box_walls(scene: Scene, top: float) -> list:

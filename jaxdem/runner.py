@@ -129,8 +129,9 @@ class Runner:
 
     def _compiled(self, model: Model, length: int, state: SimState):
         """The chunk executable for these shapes; compile time is counted apart."""
-        key = (model, length, jax.tree_util.tree_structure(state),
-               tuple(x.shape for x in jax.tree_util.tree_leaves(state)))
+        args = (self.params, state)
+        key = (model, length, jax.tree_util.tree_structure(args),
+               tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(args)))
         if key not in _COMPILED:
             t0 = time.perf_counter()
             _COMPILED[key] = chunk_fn(model, length).lower(self.params, state).compile()

@@ -394,9 +394,10 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
         ConfigError (bad resume), SweepError (a point blew up), KeyboardInterrupt
         (after saving a checkpoint at the last chunk boundary).
     """
+    import jax
     import numpy as np
 
-    from . import checkpoint, io
+    from . import checkpoint
     from . import sharding as sh
     from .errors import SimulationError
     from .measure import measure
@@ -471,7 +472,10 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             point = sh.pad_indices(points, layout.batch_size)[b]
             raise SweepError(f"grid point {point} ({sweep.label(point)}): "
                              f"{str(exc).split(': ', 1)[-1]}") from None
-        found = measure(runner.model, runner.params, runner.state)
+        if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
+            found = measure(runner.model, *sh.to_host((runner.params, runner.state)))
+        else:
+            found = measure(runner.model, runner.params, runner.state)
         part = _host_results(runner, len(points), found)
         arrays.update({f"b{k}/{name}": v for name, v in part.items()})
         meta["done"].append(k)
@@ -586,6 +590,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def initialize_distributed():
+    """``jax.distributed.initialize()``: automatic under Slurm, Open MPI and on TPU
+    pods; elsewhere from ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0),
+    ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``."""
+    import jax
+
+    env = os.environ
+    kwargs = {}
+    if "JAX_COORDINATOR_ADDRESS" in env:
+        try:
+            kwargs = dict(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+                          num_processes=int(env["JAX_NUM_PROCESSES"]),
+                          process_id=int(env["JAX_PROCESS_ID"]))
+        except (KeyError, ValueError) as exc:
+            raise ConfigError(f"distributed: JAX_COORDINATOR_ADDRESS needs integer "
+                              f"JAX_NUM_PROCESSES and JAX_PROCESS_ID ({exc})") from None
+    jax.distributed.initialize(**kwargs)
+
+
 def _on_sigterm(signum, frame):
     raise KeyboardInterrupt
 
@@ -616,7 +639,11 @@ def main(argv=None) -> int:
     import jax
 
     if args.distributed:
-        jax.distributed.initialize()
+        try:
+            initialize_distributed()
+        except ConfigError as exc:
+            print(f"jaxdem sweep: error: {exc}", file=sys.stderr)
+            return 2
     from .errors import CapacityError
 
     try:

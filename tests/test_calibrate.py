@@ -143,18 +143,18 @@ def test_gradients_finite_at_contact_edge_cases(restitution, case):
 def test_gradients_finite_at_rest_exactly_touching(restitution):
     """Overlap exactly 0 for the whole horizon: the untaken sqrt branches everywhere."""
     base = restitution.sim
+    grains = base.state.grains
 
-    def loss(log_gamma, mu, state):
+    def loss(log_gamma, mu, position, angle):
         p = base.params.replace(gamma_n=jnp.exp(log_gamma), mu=mu)
-        r = rollout(base.model, p, state, 20)
-        g = r.state.grains
+        state = base.state.replace(grains=grains.replace(
+            position=position, angle=angle, velocity=jnp.zeros_like(grains.velocity)))
+        g = rollout(base.model, p, state, 20).state.grains
         return jnp.sum(g.position**2) + jnp.sum(g.velocity**2) + jnp.sum(g.angular_velocity**2)
 
-    at_rest = base.state.replace(grains=base.state.grains.replace(
-        velocity=jnp.zeros_like(base.state.grains.velocity)))
-    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(jnp.log(3e3), base.params.mu, at_rest)
-    leaves = [x for x in jax.tree_util.tree_leaves(grads) if jnp.issubdtype(x.dtype, jnp.inexact)]
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(
+        jnp.log(3e3), base.params.mu, grains.position, grains.angle)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in grads), grads
 
 
 def test_gradients_finite_while_wall_contacts_open_and_close(friction):

@@ -87,15 +87,32 @@ def final_overlap_error(integrator, per_period, periods=2):
     return abs(d_sim - reference_overlap(m, d0, n * dt)) / d0
 
 
-@pytest.mark.parametrize("integrator,order", [("verlet", 2.0), (GEAR, 3.0)])
+@pytest.mark.parametrize("integrator,order", [("verlet", 2.0), (GEAR, 5.0)])
 def test_order_of_accuracy_on_a_smooth_hertz_oscillation(integrator, order):
     """Global error of the overlap after two periods, halving dt three times: the
-    observed order is at least ``order`` (Verlet: 2)."""
+    observed order is at least ``order`` (Verlet 2; Gear 5, measured ~6.5 over whole
+    periods, once its higher derivatives start from the forces, not from zero)."""
     steps = [20, 40, 80, 160]
     err = np.array([final_overlap_error(integrator, s) for s in steps])
     observed = np.log2(err[:-1] / err[1:])
     assert np.all(err[1:] < err[:-1]), err
     assert np.min(observed) > order - 0.3, (err, observed)
+
+
+def test_gear_start_sets_higher_derivatives_from_the_forces():
+    """At the top of the bounce (v = 0) the third derivative vanishes and the fourth is
+    ``-(1.5 k / m) sqrt(delta) delta''``: the start-up estimate matches it to O(dt^2)."""
+    m, d0, period = disk_on_wall()
+    dt = period / 40
+    wall = Wall((-50.0, -1.0), (50.0, -1.0))
+    sim = prepare_configuration(SMOOTH.replace(integrator=GEAR), [[0.0, -d0]], [0.0], walls=[wall],
+                                dt=dt, extent=4.0)
+    h = np.asarray(sim.state.grains.higher)[0]
+    acc_d = G - K / m * d0**1.5  # overlap acceleration
+    d4 = -(1.5 * K / m) * math.sqrt(d0) * acc_d
+    np.testing.assert_allclose(h[0], 0.0, atol=1e-6 * abs(d4) * dt**4 / 24)
+    np.testing.assert_allclose(h[1, 1], -d4 * dt**4 / 24, rtol=2e-2)  # y = -delta
+    assert np.all(h[2] == 0.0)
 
 
 def test_gear_is_more_accurate_than_verlet_at_equal_step():

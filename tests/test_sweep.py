@@ -116,12 +116,11 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
                 1.0 + np.nanmax(np.abs(value), initial=0.0)), equal_nan=True, err_msg=key)
 
     # one point exactly as `jaxdem deposit` runs it: its own static model (a
-    # smaller cell grid and cell table than the grid's, which d = 3 sets)
+    # smaller cell table than the grid's, which d = 3 sets)
     point = 1
     scene = tiny.scenes[point]
     own = prepare_deposition(scene)
-    assert own.model.grid_shape != model.grid_shape
-    assert own.model.cell_capacity != model.cell_capacity
+    assert own.model.cell_capacity < model.cell_capacity
     runner = Runner.from_simulation(own, chunk_steps=tiny.chunk_steps)
     runner.run_deposition()
     assert int(runner.steps[0]) == int(data["steps"][point])

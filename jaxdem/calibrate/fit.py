@@ -159,14 +159,20 @@ class Calibration(NamedTuple):
 
 
 def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
-              learning_rate: float = 0.1, max_iter: int = 200, fd_step: Optional[float] = None,
-              bracket: Optional[tuple] = None, bisect_iter: int = 12) -> Calibration:
+              learning_rate: float = 0.15, max_iter: int = 200, fd_step: Optional[float] = None,
+              ad_patience: int = 2, bracket: Optional[tuple] = None,
+              bisect_iter: int = 12) -> Calibration:
     """Adam on ``log(parameter)`` until the observable is within ``tolerance`` (relative).
 
+    Stops once the relative error is below ``tolerance / 4``; ``converged``
+    says whether the final error is below ``tolerance``.
+
     Args:
-        fd_step: if set, each step also takes a central finite difference of the
-            loss (step ``fd_step`` in the log) and uses it instead of the
-            gradient when the two disagree in sign (chaotic experiments).
+        fd_step: for chaotic experiments: each step also takes a central finite
+            difference of the loss (step ``fd_step`` in the log: a smoothed
+            slope) and uses it instead of the gradient when the gradient is not
+            finite or disagrees in sign; after ``ad_patience`` such steps in a
+            row the gradient is no longer computed.
         bracket: ``(low, high)`` parameter values; if Adam has not converged,
             bisection on the observable inside the bracket finishes the job.
     """
@@ -175,32 +181,40 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
     opt = optax.adam(learning_rate)
     opt_state = opt.init(x)
     hist = {k: [] for k in ("value", "loss", "observable", "gradient", "fd_gradient")}
-    fallbacks, ev, converged = 0, None, False
-    for _ in range(max_iter):
+    fallbacks, strikes, use_ad, ev, notes = 0, 0, True, None, []
+    for it in range(max_iter):
         value = float(math.exp(float(x)))
-        ev = evaluate(exp, value, target)
+        ev = evaluate(exp, value, target if use_ad else None)
+        loss = ev.loss if use_ad else ((ev.observable - target) / target) ** 2
         grad = ev.gradient
         fd = finite_difference(exp, value, target, fd_step) if fd_step else math.nan
-        for k, v in zip(hist, (value, ev.loss, ev.observable, grad, fd)):
+        for k, v in zip(hist, (value, loss, ev.observable, grad, fd)):
             hist[k].append(v)
         if abs(ev.observable - target) <= 0.25 * tolerance * abs(target) and ev.valid:
-            converged = True
             break
-        if not math.isfinite(grad) or (fd_step and np.sign(fd) != np.sign(grad)):
-            grad, fallbacks = fd, fallbacks + 1
+        if fd_step:
+            if not math.isfinite(grad) or np.sign(fd) != np.sign(grad):
+                grad, fallbacks, strikes = fd, fallbacks + 1, strikes + 1
+                if use_ad and strikes >= ad_patience:
+                    use_ad = False
+                    notes.append(f"gradient abandoned at iteration {it}")
+            else:
+                strikes = 0
+        elif not math.isfinite(grad):
+            notes.append(f"stopped: gradient not finite at {exp.value_name} = {value:.6g}")
+            break
         updates, opt_state = opt.update(jnp.asarray(grad), opt_state)
         x = optax.apply_updates(x, updates)
-    method = "adam" + (f" (finite-difference fallback {fallbacks}x)" if fallbacks else "")
+    if fallbacks:
+        notes.insert(0, f"finite-difference slope used in {fallbacks} of {len(hist['value'])} steps")
+    method = "adam" + (f" ({'; '.join(notes)})" if notes else "")
     rel = abs(ev.observable - target) / abs(target)
     if rel > tolerance and bracket is not None:
         ev = _bisect(exp, target, bracket, tolerance, bisect_iter)
         method += " + bisection"
         rel = abs(ev.observable - target) / abs(target)
-        hist["value"].append(ev.value)
-        hist["loss"].append(rel**2)
-        hist["observable"].append(ev.observable)
-        hist["gradient"].append(math.nan)
-        hist["fd_gradient"].append(math.nan)
+        for k, v in zip(hist, (ev.value, rel**2, ev.observable, math.nan, math.nan)):
+            hist[k].append(v)
     return Calibration(exp.name, exp.value_name, float(target), float(initial), ev.value,
                        ev.observable, rel, tolerance, bool(rel <= tolerance and ev.valid), method,
                        len(hist["value"]), hist, time.perf_counter() - t0)
