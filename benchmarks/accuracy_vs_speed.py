@@ -55,10 +55,13 @@ CHUNK = 1000
 # ---- the scene and the knobs ----------------------------------------------------------
 
 SCALE = dict(  # what was scaled from the issue's scene, and why: see the module docstring
-    aspect_ratio=5.0, n_grains=100, box_width_factor=6.0, k_n=10.0, gamma_t=1e3,
+    aspect_ratio=5.0, n_grains=100, box_width_factor=6.0, gamma_t=1e3,
     insertion="surface", drop_height=3.0, feed_rate=3000.0, relax_threshold=1e-4,
     max_relax_time=0.2, chunk_steps=CHUNK,
 )
+# reference stiffness [N/m^1.5] per Bond number: the paper's 1e3 softened 100x without
+# cohesion, 10x at Bo_g = 1e4 (softer lets cohesion pull overlaps past the 0.1 w blow-up limit)
+STIFFNESS = {0.0: 10.0, 1e4: 100.0}
 DEFAULT = dict(integrator="verlet", dtype="float32", dt_fraction=20.0)
 REFERENCE = dict(integrator="gear", dtype="float64", dt_fraction=100.0)
 REFERENCE_SEEDS = (0, 1, 2)
@@ -70,7 +73,8 @@ def settings(quick: bool = False) -> list:
     out = []
     for tag, bond in BONDS.items():
         def add(group, label, **change):
-            scene = {**SCALE, **DEFAULT, "bond_number": bond, "seed": 0, **change}
+            scene = {**SCALE, **DEFAULT, "k_n": STIFFNESS[bond], "bond_number": bond, "seed": 0,
+                     **change}
             out.append(dict(name=f"{tag}/{group}/{label}", group=group, label=label,
                             bond=bond, scene=scene))
 
@@ -81,9 +85,10 @@ def settings(quick: bool = False) -> list:
         for frac in (10, 20):
             add("integrator", f"gear-f32-1/{frac}", integrator="gear", dt_fraction=float(frac))
         add("dtype", "verlet-f64-1/20", dtype="float64")
-        add("dtype", "gear-f64-1/20", integrator="gear", dtype="float64")
+        if bond == 0:  # (left out at Bo_g = 1e4 for time: 2.5x dearer steps there)
+            add("dtype", "gear-f64-1/20", integrator="gear", dtype="float64")
         for factor in (10, 100):
-            add("stiffness", f"k/{factor}", k_n=SCALE["k_n"] / factor)
+            add("stiffness", f"k/{factor}", k_n=STIFFNESS[bond] / factor)
         add("feed", "150/s", feed_rate=150.0)
         for n in (50, 200):
             add("grains", f"N={n}", n_grains=n)
@@ -94,6 +99,28 @@ def settings(quick: bool = False) -> list:
                 "stiffness/k/10")
         out = [s for s in out if s["name"].split("/", 1)[1] in keep]
     return out
+
+
+# bulk region of the volume fraction, in grain lengths L = 5 w: one length off the bottom,
+# one below the lowest of 6 column tops (columns one length wide), one width off each side
+PHI_REGION = dict(bottom=1.0, top=1.0, side=0.2, columns=6)
+
+
+def engine_fingerprint() -> str:
+    """Short hash of the jaxdem sources the run imported (runs must share one engine)."""
+    import hashlib
+
+    import jaxdem
+
+    root = os.path.dirname(jaxdem.__file__)
+    digest = hashlib.sha1()
+    for dirpath, dirnames, filenames in sorted(os.walk(root)):
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+        for name in sorted(filenames):
+            if name.endswith(".py"):
+                with open(os.path.join(dirpath, name), "rb") as fh:
+                    digest.update(name.encode() + fh.read())
+    return digest.hexdigest()[:10]
 
 
 # ---- one deposition (runs in its own process) --------------------------------------------
@@ -147,9 +174,11 @@ def run_deposition(spec: dict) -> dict:
     grains = one.grains
     n_along = samples_along(grains.half_length, grains.active)
     # measure's bulk keeps 2 grain lengths off the bottom and the surface: a 100-grain
-    # pile is ~6 lengths tall, so volume fraction here keeps 1 length off each side
-    pk = jax.jit(lambda g, w: packing(g, w, 20, n_along, bottom_layers=1.0, top_layers=1.0,
-                                      side_layers=1.0))(grains, params.box_width)
+    # pile is 4-8 lengths tall, so the volume fraction here uses PHI_REGION
+    pk = jax.jit(lambda g, w: packing(g, w, 20, n_along, n_columns=PHI_REGION["columns"],
+                                      bottom_layers=PHI_REGION["bottom"],
+                                      top_layers=PHI_REGION["top"],
+                                      side_layers=PHI_REGION["side"]))(grains, params.box_width)
     overlap = float(_largest_overlap(runner.model, params, grains, one.contacts))
     mass = float(np.asarray(grains.mass)[0])
     weight_si = n * mass * scene.gravity  # N
@@ -222,7 +251,7 @@ def run_gas(spec: dict) -> dict:
     from jaxdem.runner import Runner, index
 
     n, box, speed = GAS["n"], GAS["box"], GAS["speed"]
-    scene = jd.Scene(aspect_ratio=5.0, k_n=SCALE["k_n"], gamma_t=0.0, mu=0.0, dtype=spec["dtype"],
+    scene = jd.Scene(aspect_ratio=5.0, k_n=STIFFNESS[0.0], gamma_t=0.0, mu=0.0, dtype=spec["dtype"],
                      integrator=spec["integrator"])
     t_c = gas_contact_time(scene, speed)
     dt = t_c / spec["fraction"]
@@ -311,23 +340,32 @@ def _cost(spec) -> float:
     return scene.n_grains ** 1.5 / jd.time_step(scene).dt
 
 
-def run_all(specs, path=RUNS):
+def run_all(specs, path=RUNS, workers: int = 1):
+    """Run the specs not yet in ``path`` (cheapest first), ``workers`` processes at a time."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
     os.makedirs(os.path.dirname(path), exist_ok=True)
     done = load_runs(path)
-    for spec in sorted(specs, key=_cost):
-        if spec["name"] in done:
-            continue
-        t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            row = dict(spec, failed="process: " + proc.stderr.strip().splitlines()[-1])
-        else:
-            row = json.loads(proc.stdout.strip().splitlines()[-1])
-        with open(path, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
-        print(f"{spec['name']}: {time.perf_counter() - t0:.0f} s "
-              f"{row.get('failed') or ''}", file=sys.stderr, flush=True)
+    todo = [s for s in sorted(specs, key=_cost) if s["name"] not in done]
+    lock = threading.Lock()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(lambda spec: _run_one(spec, path, lock), todo))
+
+
+def _run_one(spec, path, lock):
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        row = dict(spec, failed="process: " + tail)
+    else:
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
+    with lock, open(path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
+    print(f"{spec['name']}: {time.perf_counter() - t0:.0f} s {row.get('failed') or ''}",
+          file=sys.stderr, flush=True)
 
 
 def main(argv=None):
@@ -336,19 +374,23 @@ def main(argv=None):
     ap.add_argument("--only", default="*", help="glob on setting names, e.g. 'bo0/dt/*'")
     ap.add_argument("--report", action="store_true", help="only write the table and plot")
     ap.add_argument("--runs", default=None, help="JSONL file of runs (default results/...)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="settings run at once (each in its own process; timings get noisier)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         spec = json.loads(args.one)
         _use_compilation_cache()
         fn = run_gas if spec["group"] == "gas" else run_deposition
-        print(json.dumps(fn(spec)))
+        row = fn(spec)
+        row.update(engine=engine_fingerprint(), finished=time.strftime("%Y-%m-%d %H:%M:%S"))
+        print(json.dumps(row))
         return
     path = args.runs or (RUNS.replace(".jsonl", "_quick.jsonl") if args.quick else RUNS)
     if not args.report:
         specs = settings(args.quick) + ([] if args.quick else gas_specs())
         specs = [s for s in specs if fnmatch.fnmatch(s["name"], args.only)]
-        run_all(specs, path)
+        run_all(specs, path, args.workers)
     write_report(load_runs(path), path.replace(".jsonl", ""))
 
 

@@ -9,8 +9,9 @@ reports
 
 - XLA's compiled memory analysis (``temp`` = buffers live during the program,
   the residuals of reverse mode among them),
-- the process's peak resident memory (``ru_maxrss``) and its growth over the
-  resident memory just before compiling,
+- the process's peak resident memory (``ru_maxrss``), its growth over the
+  resident memory just before compiling (compilation itself takes some
+  hundreds of MiB) and the part of it reached only while the gradient ran,
 - compile time and the best of ``--repeat`` gradient evaluations.
 
 Run::
@@ -65,7 +66,7 @@ def child(args) -> dict:
     def loss(log_mu, params, state):
         p = params.replace(mu=jnp.exp(log_mu))
         r = rollout(sim.model, p, state, args.steps, checkpoint_every=ckpt, rebuild_every=20)
-        return C.proxy_volume_fraction(p, state, r.state)[0], r.stale
+        return C.proxy_volume_fraction(p, state, r.state)[0], r.stale | r.overflow
 
     fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
     x = jnp.asarray(math.log(0.5), sim.params.mu.dtype)
@@ -73,11 +74,12 @@ def child(args) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(x, sim.params, sim.state).compile()
     compile_s = time.perf_counter() - t0
+    peak_compile = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     mem = compiled.memory_analysis()
     times = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
-        (value, stale), grad = compiled(x, sim.params, sim.state)
+        (value, invalid), grad = compiled(x, sim.params, sim.state)
         jax.block_until_ready(grad)
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -87,8 +89,9 @@ def child(args) -> dict:
                 segment=segment_length(args.steps, ckpt, 20), grains=args.grains,
                 compile_s=compile_s, grad_s=min(times),
                 temp_mib=getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20,
-                peak_rss_mib=peak, rss_growth_mib=peak - rss0, value=float(value),
-                grad=float(grad), stale=bool(stale), device=str(jax.devices()[0]))
+                peak_rss_mib=peak, rss_growth_mib=peak - rss0,
+                run_growth_mib=peak - peak_compile, value=float(value),
+                grad=float(grad), invalid=bool(invalid), device=str(jax.devices()[0]))
 
 
 def main(argv=None):
@@ -123,12 +126,13 @@ def main(argv=None):
     print(f"\nOne gradient of the centre-of-mass volume fraction w.r.t. log(mu), "
           f"{args.grains} rods settling, {args.dtype}, {rows[0]['device'] if rows else '?'}\n")
     print("| steps | checkpoint | segment | compile [s] | gradient [s] | XLA temp [MiB] "
-          "| peak RSS [MiB] | RSS growth [MiB] | gradient |")
-    print("|---:|:---|---:|---:|---:|---:|---:|---:|---:|")
+          "| peak RSS [MiB] | RSS growth [MiB] | of which after compile [MiB] | gradient |")
+    print("|---:|:---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['steps']} | {r['checkpoint']} | {r['segment'] or '-'} | {r['compile_s']:.1f} "
               f"| {r['grad_s']:.2f} | {r['temp_mib']:.1f} | {r['peak_rss_mib']:.0f} "
-              f"| {r['rss_growth_mib']:.0f} | {r['grad']:.6g} |")
+              f"| {r['rss_growth_mib']:.0f} | {r['run_growth_mib']:.0f} | {r['grad']:.6g}"
+              f"{' (stale/overflow!)' if r['invalid'] else ''} |")
     print("\ncommand: python benchmarks/calibration.py " + " ".join(argv or sys.argv[1:]))
     return 0
 

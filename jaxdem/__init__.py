@@ -5,13 +5,21 @@ __version__ = "0.1.0"
 from . import checkpoint
 from .errors import CapacityError, SimulationError
 from .io import read_result, read_scene, write_result, write_run
+from .janssen import JanssenFit, fit_janssen
+from .measure import make_measure, measure
+from .orientation import order_parameter, orientation_histogram
+from .packing import Packing, packing
+from .stress import contact_counts, grain_stress, load_balance, mean_stress, pressure_profile, principal_direction
 from .model import (Simulation, Wall, prepare_configuration, prepare_deposition,
                     prepare_depositions, time_step)
 from .runner import Runner
 from .scene import ConfigError, Scene
 
 __all__ = [
-    "CapacityError", "ConfigError", "Runner", "Scene", "Simulation", "SimulationError", "Wall",
-    "checkpoint", "prepare_configuration", "prepare_deposition", "prepare_depositions",
-    "read_result", "read_scene", "time_step", "write_result", "write_run",
+    "CapacityError", "ConfigError", "JanssenFit", "Packing", "Runner", "Scene", "Simulation",
+    "SimulationError", "Wall", "checkpoint", "contact_counts", "fit_janssen", "grain_stress",
+    "load_balance", "make_measure", "mean_stress", "measure", "order_parameter",
+    "orientation_histogram", "packing", "prepare_configuration", "prepare_deposition",
+    "prepare_depositions", "pressure_profile", "principal_direction", "read_result", "read_scene",
+    "time_step", "write_result", "write_run",
 ]

@@ -57,7 +57,8 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
         y0 = surface_height(params, state) + params.insert_height
     else:
         y0 = params.insert_height
-    y = jnp.full((m,), y0, dtype)
+    # the lowest point of the grain sits at the band height, whatever its tilt
+    y = y0 + a * jnp.abs(jnp.sin(angle)) + r
     velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
 
     # room against every active grain
@@ -74,7 +75,7 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     slot = jnp.minimum(feed.inserted, n - 1)
     put = lambda arr, value: arr.at[slot].set(jnp.where(go, value, arr[slot]))  # noqa: E731
     grains = grains.replace(
-        position=put(grains.position, jnp.stack([x[choice], y0])),
+        position=put(grains.position, jnp.stack([x[choice], y[choice]])),
         angle=put(grains.angle, angle[choice]),
         velocity=put(grains.velocity, velocity),
         angular_velocity=put(grains.angular_velocity, 0.0),

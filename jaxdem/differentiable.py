@@ -166,8 +166,9 @@ def check(result: Rollout, what: str = "rollout") -> Rollout:
     if np.any(err != 0):
         b = int(np.argmax(err != 0))
         pick = lambda x: np.asarray(x).reshape(-1)[b]  # noqa: E731
-        raise SimulationError(int(err[b]), int(pick(state.error_step)), int(pick(state.error_grain)),
-                              float(pick(state.error_value)), f"{what}: differentiable rollout",
+        raise SimulationError(int(err[b]), int(pick(state.error_step)),
+                              int(pick(state.error_grain)), float(pick(state.error_value)),
+                              f"{what}: differentiable rollout",
                               batch_index=b if err.size > 1 else None)
     if bool(np.any(np.asarray(result.overflow))):
         raise CapacityError(f"{what}: a scheduled rebuild overflowed the neighbour list or a "
@@ -181,12 +182,13 @@ def check(result: Rollout, what: str = "rollout") -> Rollout:
 
 
 def required_skin(params: Params, state: SimState, n_steps: int, safety: float = 1.5) -> float:
-    """A skin [w] that no endpoint can outrun in ``n_steps`` free-flight steps (host).
+    """A skin [w] for a list that must last ``n_steps`` steps (host-side estimate).
 
-    Bound per grain: ``(|v| + a |omega|) T + g T^2 / 2`` with ``T = n_steps dt``,
-    doubled (the list is valid while endpoints move less than ``skin / 2``) and
-    times ``safety``. Collisions can only redistribute kinetic energy, so for a
-    dissipative system use the largest speed, not each grain's own.
+    Free-flight bound per grain ``(|v| + a |omega|) T + g T^2 / 2`` with ``T =
+    n_steps dt``, at the largest speed of any grain (collisions can hand speed
+    on), doubled (the list holds while endpoints move less than ``skin / 2``)
+    and times ``safety``. Conservative for supported grains (it counts the
+    free fall); :func:`check` catches whatever it underestimates.
     """
     g = state.grains
     t = float(n_steps) * float(params.dt)

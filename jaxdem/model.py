@@ -321,9 +321,9 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
         half_length: (N,) per-grain core half-lengths [w]; the scene's by default.
         extent: size of the region the grains explore [w] (grid and precision).
     """
-    position = np.asarray(position, float).reshape(-1, 2)
+    position, angle, velocity, angular_velocity, half_length = _checked_arrays(
+        position, angle, velocity, angular_velocity, half_length, walls, dt)
     n = position.shape[0]
-    angle = np.asarray(angle, float).reshape(n)
     ts = time_step(scene)
     warn_unstable(scene, ts)
     dt = dt or ts.dt
@@ -342,8 +342,8 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     model = _static_model(scene, n, len(walls), cell, top, deposition=False, gravity=gravity)
     model = dataclasses.replace(model, grid_shape=(int(math.ceil(top / cell)) + 1,) * 2)
     params = make_params(scene, walls, dt, cell, 0.0)
-    v = np.zeros((n, 2)) if velocity is None else np.asarray(velocity, float).reshape(n, 2) / w
-    om = np.zeros(n) if angular_velocity is None else np.asarray(angular_velocity, float).reshape(n)
+    v = np.zeros((n, 2)) if velocity is None else velocity / w
+    om = np.zeros(n) if angular_velocity is None else angular_velocity
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     grains = Grains(
         position=f(position), angle=f(angle), velocity=f(v), angular_velocity=f(om),
@@ -355,18 +355,68 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     state = _initial_state(model, grains, scene.seed, dtype)
     # compiled: op-by-op dispatch of these two costs ~20 s per new grain count
     contacts = _build_jit(model, params, grains, state.contacts)
-    if not scene.neighbor_capacity:
+    need = int(math.ceil(1.25 * int(contacts.max_neighbors))) + 2
+    if not scene.neighbor_capacity and need != model.capacity:
         # size the list from the measured occupancy plus a margin (it grows on overflow)
-        need = int(math.ceil(1.25 * int(contacts.max_neighbors))) + 2
-        if need != model.capacity:
-            model = model.with_capacity(capacity=need)
-            state = _initial_state(model, grains, scene.seed, dtype)
-            contacts = _build_jit(model, params, grains, state.contacts)
+        model = model.with_capacity(capacity=need)
+        state = _initial_state(model, grains, scene.seed, dtype)
+        contacts = _build_jit(model, params, grains, state.contacts)
     state = state.replace(contacts=contacts)
+    if bool(contacts.overflow):
+        # an explicit capacity too small: the runner grows the list at its first chunk,
+        # but the starting accelerations must already see every contact
+        wide = model.with_capacity(capacity=need)
+        full = _initial_state(wide, grains, scene.seed, dtype)
+        full = full.replace(contacts=_build_jit(wide, params, grains, full.contacts))
+        full = _start(wide, params, full, scene)
+        return Simulation(model, params, state.replace(grains=full.grains))
+    return Simulation(model, params, _start(model, params, state, scene))
+
+
+def _start(model: Model, params: Params, state: SimState, scene: Scene) -> SimState:
+    """Accelerations (and Gear's higher derivatives) from the forces at the start."""
     state = _with_accelerations_jit(model, params, state)
     if scene.integrator == "gear":
         state = _gear_start_jit(model, params, state)
-    return Simulation(model, params, state)
+    return state
+
+
+def _checked_arrays(position, angle, velocity, angular_velocity, half_length, walls, dt):
+    """Shapes and values of an explicit configuration; ConfigError naming the field."""
+    def array(name, value, shape):
+        try:
+            out = np.asarray(value, float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected numbers, got {value!r}") from None
+        if out.size != int(np.prod(shape)):
+            raise ConfigError(f"{name}: expected shape {shape}, got {out.shape}")
+        out = out.reshape(shape)
+        if not np.all(np.isfinite(out)):
+            raise ConfigError(f"{name}: must be finite")
+        return out
+
+    position = np.asarray(position, float) if np.size(position) else np.zeros((0, 2))
+    if position.ndim != 2 or position.shape[-1] != 2 or position.shape[0] < 1:
+        raise ConfigError(f"position: expected shape (N, 2) with N >= 1, got {position.shape}")
+    n = position.shape[0]
+    position = array("position", position, (n, 2))
+    angle = array("angle", angle, (n,))
+    velocity = None if velocity is None else array("velocity", velocity, (n, 2))
+    angular_velocity = (None if angular_velocity is None
+                        else array("angular_velocity", angular_velocity, (n,)))
+    if half_length is not None:
+        half_length = array("half_length", half_length, (n,))
+        if np.any(half_length < 0):
+            raise ConfigError("half_length: must be >= 0")
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0):
+        raise ConfigError(f"dt: must be a finite number >= 0, got {dt!r}")
+    for wall in walls:
+        ends = np.asarray([wall.start, wall.end], float)
+        if ends.shape != (2, 2) or not np.all(np.isfinite(ends)):
+            raise ConfigError(f"walls: wall ends must be two finite points, got {wall}")
+        if not (math.isfinite(wall.radius) and wall.radius >= 0):
+            raise ConfigError(f"walls: wall radius must be >= 0, got {wall.radius}")
+    return position, angle, velocity, angular_velocity, half_length
 
 
 def with_accelerations(model: Model, params: Params, state: SimState) -> SimState:

@@ -193,11 +193,18 @@ def _require(ok: bool, message: str):
 def _validate(s: Scene):
     for f in fields(s):
         v = getattr(s, f.name)
-        if f.type in ("float", float) and isinstance(v, (int, float)) and not isinstance(v, bool):
+        kind = str(f.type)
+        if kind == "float":
+            _require(isinstance(v, (int, float)) and not isinstance(v, bool),
+                     f"{f.name}: expected a number, got {v!r}")
             _require(math.isfinite(v), f"{f.name}: must be finite, got {v!r}")
-        if f.type in ("int", int):
+        elif kind == "int":
             _require(isinstance(v, int) and not isinstance(v, bool),
                      f"{f.name}: expected an integer, got {v!r}")
+        elif kind == "bool":
+            _require(isinstance(v, bool), f"{f.name}: expected true or false, got {v!r}")
+        elif kind == "str":
+            _require(isinstance(v, str), f"{f.name}: expected a string, got {v!r}")
     _require(s.aspect_ratio >= 1.0, f"aspect_ratio: must be >= 1 (1 is a disk), got {s.aspect_ratio}")
     _require(s.bond_number >= 0.0, f"bond_number: must be >= 0, got {s.bond_number}")
     _require(s.n_grains >= 1, f"n_grains: must be >= 1, got {s.n_grains}")

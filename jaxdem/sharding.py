@@ -1,4 +1,4 @@
-"""The batch axis across devices, and the batch size that fits in memory.
+"""Batches of a sweep grid: their static model, their size, their place on devices.
 
 A sweep's batch (leading axis ``B`` of every ``params`` and ``state`` leaf) is
 laid out on a one-dimensional :class:`jax.sharding.Mesh` over ``jax.devices()``
@@ -15,6 +15,8 @@ same (deterministic) host arrays and :func:`put_batch` hands each device its
 rows; :func:`to_host` gathers results back (``process_allgather``) and only
 process 0 writes files.
 
+Every batch of a grid has the grid's static model (:func:`grid_model`) and the
+same size ``B`` (:func:`choose_layout`), so the grid compiles one chunk program.
 Batch size: :func:`fit_batch` takes the compiled chunk's
 ``memory_analysis()`` (arguments + outputs + temporaries, per device) divided
 by the scenes each device holds, and the memory available per device (the
@@ -24,6 +26,7 @@ its CPU devices).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from typing import Optional
@@ -154,3 +157,84 @@ def fit_batch(per_point_bytes: float, available: int, fraction: float, devices: 
     per_device = int(fraction * available // max(per_point_bytes, 1.0))
     full = padded_size(n_points, devices)
     return max(devices, min(full, per_device * devices))
+
+
+# ---- batches of a grid -----------------------------------------------------------------
+
+
+def grid_model(scenes):
+    """The static model of a whole grid: each capacity the largest over the points,
+    the physics terms their union (as :func:`jaxdem.model.prepare_depositions`)."""
+    from . import model as engine
+
+    models = [engine._deposition_parts(s)[0] for s in scenes]
+    return dataclasses.replace(
+        models[0],
+        n_slots=max(m.n_slots for m in models), capacity=max(m.capacity for m in models),
+        cell_capacity=max(m.cell_capacity for m in models),
+        grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
+        cohesion=any(m.cohesion for m in models), friction=any(m.friction for m in models),
+        damping=any(m.damping for m in models), gravity=any(m.gravity for m in models))
+
+
+def batch_simulation(scenes, model):
+    """One batched Simulation of ``scenes`` (leading axis B) with the shapes of
+    ``model`` (the grid's), so every batch of a grid runs one compiled program."""
+    import jax.numpy as jnp
+
+    from . import model as engine
+
+    sims = [engine._deposition_state(s, model, engine._deposition_parts(s)[1]) for s in scenes]
+    stack = lambda *x: jnp.stack(x)  # noqa: E731
+    return engine.Simulation(model, jax.tree_util.tree_map(stack, *[s.params for s in sims]),
+                             jax.tree_util.tree_map(stack, *[s.state for s in sims]))
+
+
+def placed_batch(scenes, points, size: int, model, sharding):
+    """The batch of grid ``points`` (indices into ``scenes``), padded to ``size``
+    with copies of its last point, placed on the mesh."""
+    padded = pad_indices(points, size)
+    sim = batch_simulation([scenes[i] for i in padded], model)
+    return sim._replace(params=put_batch(sim.params, sharding),
+                        state=put_batch(sim.state, sharding))
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """How a grid of ``P`` points is cut into batches."""
+
+    batch_size: int  # B, a multiple of the device count; every batch is padded to it
+    batches: tuple  # tuple of tuples of point indices (unpadded), grid order
+    per_point_bytes: float = 0.0  # measured footprint per point on one device (0: not measured)
+    available_bytes: int = 0  # per device, when measured
+
+
+def split(n_points: int, size: int) -> tuple:
+    return tuple(tuple(range(i, min(i + size, n_points))) for i in range(0, n_points, size))
+
+
+def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
+                  memory_fraction: float = 0.5) -> Layout:
+    """Batch size: ``max_batch`` points per device if given, else the largest that fits.
+
+    The footprint is measured, not guessed: the chunk is compiled for the first
+    batch at the largest candidate size (the whole grid) and its
+    ``memory_analysis()`` divided by the points each device holds; when that
+    batch fits, the compiled program is the one the run uses (jit cache).
+    """
+    from .runner import chunk_fn
+
+    devices = n_devices(sharding)
+    n_points = len(scenes)
+    full = padded_size(n_points, devices)
+    if max_batch:
+        size = min(full, max_batch * devices)
+        return Layout(size, split(n_points, size))
+    available = available_bytes()
+    sim = placed_batch(scenes, list(range(min(full, n_points))), full, model, sharding)
+    compiled = chunk_fn(model, chunk_steps).lower(sim.params, sim.state).compile()
+    total = compiled_bytes(compiled)
+    per_device = full // devices
+    per_point = (total / per_device) if total else 3.0 * tree_bytes((sim.params, sim.state)) / full
+    size = min(full, fit_batch(per_point, available, memory_fraction, devices, n_points))
+    return Layout(size, split(n_points, size), per_point, available)

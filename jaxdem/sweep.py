@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 from .scene import ConfigError, Scene, coerce_fields
+from .sharding import Layout, batch_simulation, grid_model  # noqa: F401 (re-exported)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -60,8 +61,9 @@ SHARED_ONLY = ("integrator", "dtype", "insertion", "chunk_steps", "checkpoint_se
 class SweepOptions:
     """The ``[sweep]`` table.
 
-    max_batch: most grid points run at once; 0 chooses it from the measured
-        per-point memory footprint.
+    max_batch: most grid points per device in one batch (a batch holds
+        ``max_batch x n_devices``); 0 chooses it from the measured per-point
+        memory footprint and the memory available per device.
     chunk_steps: steps per compiled chunk; 0 takes the scenes' ``chunk_steps``.
     checkpoint_seconds: wall time between checkpoints [s]; < 0 takes the scenes'.
     memory_fraction: share of the available memory a batch may use.
@@ -228,84 +230,6 @@ def sweep_hash(sweep: Sweep) -> str:
     return hashlib.sha256(sweep.text.encode()).hexdigest()
 
 
-# ---- batches ---------------------------------------------------------------------------
-
-
-def grid_model(scenes):
-    """The static model of the whole grid: each capacity the largest over the points."""
-    from . import model as engine
-
-    models = [engine._deposition_parts(s)[0] for s in scenes]
-    return dataclasses.replace(
-        models[0],
-        n_slots=max(m.n_slots for m in models), capacity=max(m.capacity for m in models),
-        cell_capacity=max(m.cell_capacity for m in models),
-        grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
-        cohesion=any(m.cohesion for m in models), friction=any(m.friction for m in models),
-        damping=any(m.damping for m in models), gravity=any(m.gravity for m in models))
-
-
-def batch_simulation(scenes, model):
-    """One batched Simulation of ``scenes`` with the shapes of ``model`` (the grid's)."""
-    import jax
-    import jax.numpy as jnp
-
-    from . import model as engine
-
-    sims = [engine._deposition_state(s, model, engine._deposition_parts(s)[1]) for s in scenes]
-    stack = lambda *x: jnp.stack(x)  # noqa: E731
-    return engine.Simulation(model, jax.tree_util.tree_map(stack, *[s.params for s in sims]),
-                             jax.tree_util.tree_map(stack, *[s.state for s in sims]))
-
-
-@dataclass(frozen=True)
-class Layout:
-    batch_size: int  # B, a multiple of the device count
-    batches: tuple  # tuple of tuples of point indices (unpadded)
-    per_point_bytes: float = 0.0  # measured footprint per point and device (0: not measured)
-    available_bytes: int = 0
-
-
-def _batches(n_points: int, size: int) -> tuple:
-    return tuple(tuple(range(i, min(i + size, n_points))) for i in range(0, n_points, size))
-
-
-def choose_layout(sweep: Sweep, model, sharding, max_batch: int = 0) -> Layout:
-    """Batch size: ``max_batch`` if given, else the largest that fits in memory.
-
-    The footprint is measured: the chunk is compiled for the first batch at the
-    largest candidate size and its ``memory_analysis()`` divided by the points
-    per device; the compiled program is kept (jit cache) when it fits.
-    """
-    from . import sharding as sh
-    from .runner import chunk_fn
-
-    devices = sh.n_devices(sharding)
-    full = sh.padded_size(sweep.n_points, devices)
-    limit = max_batch or sweep.options.max_batch
-    size = full if not limit else max(devices, min(full, (limit // devices) * devices))
-    if limit:
-        return Layout(size, _batches(sweep.n_points, size))
-    available = sh.available_bytes()
-    sim = _placed(sweep, model, list(range(min(size, sweep.n_points))), size, sharding)
-    state_bytes = sh.tree_bytes((sim.params, sim.state)) / size
-    compiled = chunk_fn(model, sweep.chunk_steps).lower(sim.params, sim.state).compile()
-    total = sh.compiled_bytes(compiled)
-    per_point = (total / (size / devices)) if total else 3.0 * state_bytes
-    size = min(size, sh.fit_batch(per_point, available, sweep.options.memory_fraction, devices,
-                                  sweep.n_points))
-    return Layout(size, _batches(sweep.n_points, size), per_point, available)
-
-
-def _placed(sweep: Sweep, model, points, size: int, sharding):
-    from . import sharding as sh
-
-    padded = sh.pad_indices(points, size)
-    sim = batch_simulation([sweep.scenes[i] for i in padded], model)
-    return sim._replace(params=sh.put_batch(sim.params, sharding),
-                        state=sh.put_batch(sim.state, sharding))
-
-
 # ---- running -----------------------------------------------------------------------------
 
 
@@ -406,17 +330,19 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
     ppath, cpath = parts_path(out_path), checkpoint.checkpoint_path(out_path)
     sharding = sh.batch_sharding()
     devices = sh.n_devices(sharding)
-    model = grid_model(sweep.scenes)
+    model = sh.grid_model(sweep.scenes)
     if resume:
         meta, arrays = read_parts(ppath, sweep)
-        layout = Layout(meta["batch_size"], tuple(tuple(b) for b in meta["batches"]),
+        layout = sh.Layout(meta["batch_size"], tuple(tuple(b) for b in meta["batches"]),
                         meta.get("per_point_bytes", 0.0), meta.get("available_bytes", 0))
         if layout.batch_size % devices:
             raise ConfigError(f"resume: batches of {layout.batch_size} do not split over "
                               f"{devices} devices; resume on the same device count")
         model = model.with_capacity(*meta["capacity"])
     else:
-        layout = choose_layout(sweep, model, sharding, max_batch)
+        layout = sh.choose_layout(sweep.scenes, model, sweep.chunk_steps, sharding,
+                                  max_batch or sweep.options.max_batch,
+                                  sweep.options.memory_fraction)
         meta = {"format": PARTS_FORMAT, "sweep_hash": sweep_hash(sweep),
                 "batch_size": layout.batch_size, "batches": [list(b) for b in layout.batches],
                 "per_point_bytes": layout.per_point_bytes,
@@ -455,7 +381,8 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             runner.params = sh.put_batch(runner.params, sharding)
             runner.state = sh.put_batch(runner.state, sharding)
         else:
-            sim = _placed(sweep, model, list(points), layout.batch_size, sharding)
+            sim = sh.placed_batch(sweep.scenes, list(points), layout.batch_size, model,
+                                  sharding)
             runner = Runner(sim.model, sim.params, sim.state, **options)
         try:
             runner.run_deposition(max_steps=sweep.options.max_steps or None)
@@ -469,9 +396,9 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             if bar is not None:
                 bar.close()
             b = int(np.argmax(np.asarray(sh.to_host(runner.state.error)) != 0))
-            point = sh.pad_indices(points, layout.batch_size)[b]
-            raise SweepError(f"grid point {point} ({sweep.label(point)}): "
-                             f"{str(exc).split(': ', 1)[-1]}") from None
+            point = int(sh.pad_indices(points, layout.batch_size)[b])
+            what = str(exc).removeprefix(f"scene {b}, ")
+            raise SweepError(f"grid point {point} ({sweep.label(point)}): {what}") from None
         if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
             found = measure(runner.model, *sh.to_host((runner.params, runner.state)))
         else:
@@ -583,7 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT.parts.npz / OUT.ckpt (same sweep file)")
     p.add_argument("--max-batch", type=int, default=0, metavar="B",
-                   help="most points per batch (default: from the measured memory footprint)")
+                   help="most points per device in one batch (default: from the measured "
+                        "memory footprint)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (one process per host)")

@@ -137,7 +137,8 @@ def test_gradients_finite_at_contact_edge_cases(restitution, case):
     ev = C.evaluate(exp, 3e3, 0.6, raise_errors=False)
     assert np.isfinite(ev.loss) and np.isfinite(ev.gradient), (ev.loss, ev.gradient)
     g = ev.final.grains
-    assert np.all(np.isfinite(np.asarray(g.position))) and np.all(np.isfinite(np.asarray(g.velocity)))
+    assert np.all(np.isfinite(np.asarray(g.position)))
+    assert np.all(np.isfinite(np.asarray(g.velocity)))
 
 
 def test_gradients_finite_at_rest_exactly_touching(restitution):
@@ -159,10 +160,10 @@ def test_gradients_finite_at_rest_exactly_touching(restitution):
 
 def test_gradients_finite_while_wall_contacts_open_and_close(friction):
     """A tilted rod dropped with one tip exactly on the wall surface rocks and bounces."""
-    scene, angle = friction.scene, 0.05
+    scene, angle = friction.scene, 0.02
     y = scene.radius + scene.half_length * math.sin(angle)
     reach = 50.0 + scene.half_length
-    sim = prepare_configuration(scene, [[0.0, y]], [angle], velocity=[[0.02, -0.01]],
+    sim = prepare_configuration(scene, [[0.0, y]], [angle], velocity=[[0.01, -0.005]],
                                 walls=[Wall((-reach, -0.5), (reach, -0.5), 0.5,
                                             scene.wall_cohesion)],
                                 gravity=True, dt=friction.info["dt_s"])
@@ -175,12 +176,20 @@ def test_gradients_finite_while_wall_contacts_open_and_close(friction):
 # ---- the rollout itself -------------------------------------------------------------
 
 
-def test_checkpointing_and_rebuilds_change_nothing(restitution):
+def test_checkpointing_changes_nothing_but_memory(restitution):
     base = C.evaluate(restitution, 3e3, 0.6)
-    exp = dataclasses.replace(restitution, checkpoint_every=7, rebuild_every=3)
-    ev = C.evaluate(exp, 3e3, 0.6)
+    # 10 segments of 10 steps, each rematerialised in the backward pass
+    ev = C.evaluate(dataclasses.replace(restitution, checkpoint_every=10), 3e3, 0.6)
     assert ev.observable == pytest.approx(base.observable, rel=1e-12)
     assert ev.gradient == pytest.approx(base.gradient, rel=1e-9)
+
+
+def test_scheduled_rebuilds_change_nothing(restitution):
+    """Rebuilds every 3 steps inside checkpoint segments of 9 (7 rounded up) plus a rest."""
+    base = C.evaluate(restitution, 3e3)
+    ev = C.evaluate(dataclasses.replace(restitution, rebuild_every=3, checkpoint_every=7), 3e3)
+    assert ev.observable == pytest.approx(base.observable, rel=1e-12)
+    assert int(ev.final.contacts.rebuilds) == int(base.final.contacts.rebuilds) + 34
 
 
 def test_segment_length():

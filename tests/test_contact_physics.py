@@ -119,6 +119,7 @@ DAMPED = BASE.replace(gamma_t=3e3, mu=0.0)  # gamma_n = 9e3 1/s: e ~ 0.7
 @pytest.mark.parametrize("orientation", ["end", "side"])
 def test_elastic_collision_restitution_is_one(orientation):
     e_sim, e_ref, _ = collide(ELASTIC, orientation)
+    print(f"\n[measured] elastic {orientation}-on restitution {e_sim:.8f}")
     assert e_ref == pytest.approx(1.0, abs=1e-8)
     assert abs(e_sim - 1.0) < 1e-3, e_sim
 
@@ -134,6 +135,7 @@ def test_damped_collision_restitution_matches_1d_hertz_dashpot(orientation):
     so does the damping rate, so the side-on restitution is lower.
     """
     e_sim, e_ref, _ = collide(DAMPED, orientation)
+    print(f"\n[measured] damped {orientation}-on restitution {e_sim:.6f}, 1-D reference {e_ref:.6f}")
     assert 0.3 < e_ref < 0.9  # damping matters
     assert e_sim == pytest.approx(e_ref, rel=1e-2), (e_sim, e_ref)
 
@@ -169,6 +171,7 @@ def test_sliding_rod_stops_after_v0_squared_over_two_mu_g():
     t = dt * CHUNK * np.arange(1, len(states) + 1)
     x = np.array([float(s.grains.position[0, 0]) for s in states])
     vx = np.array([float(s.grains.velocity[0, 0]) for s in states])
+    print(f"\n[measured] stopping distance {x[-1]:.6f} w, v0^2/(2 mu g) = {expected:.6f} w")
     assert x[-1] == pytest.approx(expected, rel=0.02), (x[-1], expected)
     # at rest at the end (up to the ringing of the loaded tangential springs, amplitude
     # ~ xi omega_t = (mu m g / 2) / (k_t sqrt(delta)) * omega_t ~ 0.1 w/s, damped by gamma_t),
@@ -187,6 +190,8 @@ def test_rod_resting_on_wall_does_not_move():
     sim, delta, dt = flat_on_wall(BASE)
     start = sim.state.grains
     _, (end,) = advance(sim, REST_STEPS)
+    print(f"\n[measured] rod on wall, 1e5 steps: angle change {float(end.grains.angle[0] - start.angle[0]):.2e}"
+          f" rad, drift {float(end.grains.position[0, 0] - start.position[0, 0]):.2e} w")
     assert abs(float(end.grains.angle[0] - start.angle[0])) < 1e-6
     assert abs(float(end.grains.position[0, 0] - start.position[0, 0])) < 1e-6
     # and it rests at the hand-derived overlap
@@ -214,6 +219,9 @@ def test_rod_on_rod_on_wall_does_not_rock_or_drift(shift):
         sim = sim._replace(state=start)
     start = sim.state.grains
     _, (end,) = advance(sim, REST_STEPS)
+    print(f"\n[measured] rod on rod (shift {shift}), 1e5 steps: angle change "
+          f"{np.max(np.abs(np.asarray(end.grains.angle) - np.asarray(start.angle))):.2e} rad, drift "
+          f"{np.max(np.abs(np.asarray(end.grains.position[:, 0] - start.position[:, 0]))):.2e} w")
     np.testing.assert_allclose(np.asarray(end.grains.angle), np.asarray(start.angle), atol=1e-6, rtol=0)
     np.testing.assert_allclose(np.asarray(end.grains.position[:, 0]), np.asarray(start.position[:, 0]),
                                atol=1e-6, rtol=0)
@@ -309,10 +317,12 @@ def test_rod_on_incline_sticks_below_and_slides_above_the_friction_angle(factor)
     if factor < 1:
         pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
         s = along(pos[:, 0], t)
+        print(f"\n[measured] incline 0.9: creep over {CHUNKS} rebuilds {np.max(np.abs(s - s[0])):.2e} w")
         assert np.max(np.abs(s - s[0])) < CREEP, s - s[0]
     else:
         _, vel = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK)
         a_sim = -sliding_acceleration(along(vel[:, 0], t), dt, REBUILD_CHUNK)
+        print(f"\n[measured] incline 1.1: acceleration {a_sim:.3f}, g(sin - mu cos) = {acc:.3f} w/s^2")
         assert a_sim == pytest.approx(acc, rel=1e-2), (a_sim, acc)
 
 
@@ -352,6 +362,7 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
         sim = settled_with_heavy_damping(sim, SETTLE)
         pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK)
         rel = along(pos[:, 1] - pos[:, 0], t)
+        print(f"\n[measured] rod on rod on incline 0.9: creep {np.max(np.abs(pos - pos[0])):.2e} w")
         assert np.max(np.abs(pos - pos[0])) < CREEP, pos - pos[0]
         # control: zeroing the springs at every rebuild makes it slip
         pos_c, _ = run_with_rebuilds(sim, 10, REBUILD_CHUNK,
@@ -361,6 +372,7 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     else:
         _, vel = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK)
         a_rel = -sliding_acceleration(along(vel[:, 1] - vel[:, 0], t), dt, REBUILD_CHUNK)
+        print(f"\n[measured] rod on rod on incline 1.1: {a_rel:.3f} vs {acc:.3f} w/s^2")
         # measured +4 %: the sliding stack chatters (see the xfail test below), which
         # lowers the mean friction a little; a single rod slides within 1 %
         assert a_rel == pytest.approx(acc, rel=6e-2), (a_rel, acc)
@@ -382,7 +394,8 @@ def test_grain_hanging_under_a_ceiling_by_cohesion(bond):
     """A rod flat under a horizontal cohesive wall (its lower face at y = 1/2),
     touching it. Cohesion ``F_c = Bo_g m g`` (shared by the two supports) beats
     gravity for Bo_g = 1.5: it hangs at ``k delta^1.5 = (Bo_g - 1) m g / 2`` per
-    support; for Bo_g = 0.5 it falls, freely once past the cohesion range."""
+    support; for Bo_g = 0.5 it falls, at (1 - Bo_g) g through the cohesion range d_c
+    and freely after it."""
     scene = BASE.replace(bond_number=bond)
     ceiling = Wall((-200.0, 1.0), (200.0, 1.0))
     d_hold = ((1.5 - 1.0) * MASS * G / (2 * K)) ** (2.0 / 3.0)
@@ -392,13 +405,20 @@ def test_grain_hanging_under_a_ceiling_by_cohesion(bond):
     _, states = advance(sim, n, every=n // 2)
     y = [float(s.grains.position[0, 1]) for s in states]
     time = n * dt
+    print(f"\n[measured] Bo_g = {bond}: y(end) = {y[-1]:.4e} w (hold overlap {d_hold:.4e}, "
+          f"free fall {-0.5 * G * time**2:.4e})")
     if bond > 1:
         # hangs, settled at the hand-derived overlap
         assert y[-1] == pytest.approx(d_hold, rel=1e-3)
         assert abs(y[-1] - y[0]) < 1e-3 * d_hold
         assert abs(float(states[-1].grains.angle[0])) < 1e-9
     else:
-        assert -y[-1] == pytest.approx(0.5 * G * time**2, rel=1e-2)
+        # net (1 - Bo_g) g downwards while within the cohesion range d_c, then free fall
+        d_c = scene.cohesion_range
+        t1 = math.sqrt(2 * d_c / ((1 - bond) * G))
+        v1 = (1 - bond) * G * t1
+        expected = d_c + v1 * (time - t1) + 0.5 * G * (time - t1) ** 2
+        assert -y[-1] == pytest.approx(expected, rel=1e-3)
 
 
 # ------------------------------------------------------------------ 6. conservation
@@ -460,6 +480,7 @@ def test_elastic_gas_conserves_energy():
     r, states = advance(sim, steps, every=steps // 5, chunk=2000)
     e = [energy(r.model, index(r.params, 0), s) for s in states]
     drift = max(abs(x - e0) / e0 for x in e)
+    print(f"\n[measured] elastic gas (Verlet, 1e5 steps): relative energy drift {drift:.2e}")
     assert drift < 1e-4, drift
     # the gas did collide: kinetic energy changed hands
     k0 = np.asarray(sim.state.grains.velocity)
@@ -491,6 +512,8 @@ def test_free_rods_conserve_linear_and_angular_momentum():
     p0, l0, sp, sl = momenta(sim.state.grains)
     _, (end,) = advance(sim, 20_000, chunk=2000)
     p1, l1, _, _ = momenta(end.grains)
+    print(f"\n[measured] momentum error {np.max(np.abs(p1 - p0)) / sp:.2e}, angular {abs(l1 - l0) / sl:.2e}"
+          " (relative)")
     np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-10 * sp)
     assert abs(l1 - l0) < 1e-10 * sl
     # there were collisions: kinetic energy was lost to damping

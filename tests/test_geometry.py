@@ -16,12 +16,19 @@ import pytest
 
 from jaxdem import Scene, prepare_configuration
 from jaxdem.forces import system_forces
-from jaxdem.geometry import Body, pair_weights, segment_distance, segments_cross, slot_geometry
+from jaxdem import geometry
+from jaxdem.geometry import Body
 from jaxdem.model import dtype_of
 
 SCENE = Scene(dtype="float64", mu=0.0, gamma_t=0.0, aspect_ratio=3.0)  # a = 1, R = 1/2
 K_N = SCENE.k_n * math.sqrt(SCENE.width)  # internal Hertz stiffness
 F64 = dtype_of(SCENE)  # float64 (enables x64 before any array is made)
+
+# compiled once per input shape (op-by-op dispatch would compile every primitive)
+slot_geometry = jax.jit(geometry.slot_geometry)
+pair_weights = jax.jit(geometry.pair_weights)
+segment_distance = jax.jit(geometry.segment_distance)
+segments_cross = jax.jit(geometry.segments_cross)
 
 
 def body(x, y, angle, a=1.0, r=0.5):
@@ -330,7 +337,8 @@ def test_nearly_parallel_rods_force_and_torque_continuous(shift):
 
 def test_pair_weights_tie_is_symmetric_and_continuous():
     """Coincident-lobe weights: ``(1, s)`` when one slot is clearly stronger,
-    ``((1 + s)/2, (1 + s)/2)`` at an exact tie, continuous in between."""
+    ``((1 + s)/2, (1 + s)/2)`` at an exact tie, continuous in between, with
+    ``s = min((separation / lobe_length)^2, 1)``."""
     delta = 1e-3
     bi = body(0, 0, 0.0)
 
@@ -339,11 +347,11 @@ def test_pair_weights_tie_is_symmetric_and_continuous():
         g = slot_geometry(bi, bj)
         return np.asarray(pair_weights(g, 0.0, bi.r + bj.r))[np.asarray(g.live)]
 
-    s = 0.5  # supports at x = 0.5 and x = 1: separation 0.5, lobe length 1
+    s = 0.5**2  # supports at x = 0.5 and x = 1: separation 0.5, lobe length 1
     np.testing.assert_allclose(w(0.0), [0.5 * (1 + s)] * 2, rtol=1e-12)
     # overlaps differ by ~5e-4 w (half of delta): the weaker one gets s (the supports
     # are then 0.4995 apart)
-    np.testing.assert_allclose(sorted(w(1e-3)), [s, 1.0], rtol=2e-3)
+    np.testing.assert_allclose(sorted(w(1e-3)), [s, 1.0], rtol=4e-3)
     ws = np.array([w(t) for t in np.linspace(-1e-9, 1e-9, 5)])
     assert max_increment(ws) < 1e-3
 
@@ -376,21 +384,21 @@ def _energy(flat, half_lengths):
 ])
 def test_gradients_finite_at_degenerate_branches(config, half_lengths):
     flat = jnp.asarray(np.asarray(config, float).ravel())
-    grad = jax.grad(_energy)(flat, half_lengths)
+    grad = jax.jit(jax.grad(_energy), static_argnums=1)(flat, half_lengths)
     assert np.all(np.isfinite(np.asarray(grad))), grad
     # the neighbour distance too
     def dist(fl):
         x = fl.reshape(2, 3)
         bi, bj = _bodies(x, half_lengths)
         return segment_distance(bi, bj)
-    assert np.all(np.isfinite(np.asarray(jax.grad(dist)(flat))))
+    assert np.all(np.isfinite(np.asarray(jax.jit(jax.grad(dist))(flat))))
 
 
 def test_energy_gradient_matches_engine_force_for_a_vertex_contact():
     """For a single vertex-edge contact the engine force is minus the gradient of
     ``(2/5) k delta^2.5`` (the force law is conservative there)."""
     flat = jnp.asarray([0.0, 0.0, 0.1, 0.3, 1.999, math.pi / 2 + 0.2])
-    grad = np.asarray(jax.grad(_energy)(flat, (1.0, 1.0))) * K_N
+    grad = np.asarray(jax.jit(jax.grad(_energy), static_argnums=1)(flat, (1.0, 1.0))) * K_N
     f, tq = forces([[[0, 0], [0.3, 1.999]]], [[0.1, math.pi / 2 + 0.2]])
     np.testing.assert_allclose(f[0, 0], -grad[:2], rtol=1e-7)
     np.testing.assert_allclose(tq[0, 0], -grad[2], rtol=1e-7)

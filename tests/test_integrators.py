@@ -19,6 +19,7 @@ GEAR = "gear"
 @pytest.mark.parametrize("orientation", ["end", "side"])
 def test_gear_elastic_restitution_is_one(orientation):
     e_sim, _, _ = phys.collide(phys.ELASTIC.replace(integrator=GEAR), orientation)
+    print(f"\n[measured] Gear elastic {orientation}-on restitution {e_sim:.8f}")
     assert abs(e_sim - 1.0) < 1e-3, e_sim
 
 
@@ -26,12 +27,14 @@ def test_gear_elastic_restitution_is_one(orientation):
 def test_gear_damped_restitution_matches_1d_hertz_dashpot(orientation):
     """Same references as the Verlet test (one contact end-on, two in parallel side-on)."""
     e_sim, e_ref, _ = phys.collide(phys.DAMPED.replace(integrator=GEAR), orientation)
+    print(f"\n[measured] Gear damped {orientation}-on restitution {e_sim:.6f}, reference {e_ref:.6f}")
     assert e_sim == pytest.approx(e_ref, rel=1e-2), (e_sim, e_ref)
 
 
 GAS_STEPS = 20_000
 
 
+@pytest.mark.slow
 def test_gear_elastic_gas_conserves_energy():
     """The elastic gas of the Verlet test, 2e4 steps (Gear is not symplectic: its
     drift grows with time, so it is checked over the shorter horizon)."""
@@ -43,6 +46,7 @@ def test_gear_elastic_gas_conserves_energy():
     r, states = phys.advance(sim, GAS_STEPS, every=GAS_STEPS // 2, chunk=2000)
     e = [phys.energy(r.model, index(r.params, 0), s) for s in states]
     drift = max(abs(x - e0) / e0 for x in e)
+    print(f"\n[measured] elastic gas (Gear, {GAS_STEPS} steps): relative energy drift {drift:.2e}")
     assert drift < 1e-4, drift
 
 
@@ -95,6 +99,7 @@ def test_order_of_accuracy_on_a_smooth_hertz_oscillation(integrator, order):
     steps = [20, 40, 80, 160]
     err = np.array([final_overlap_error(integrator, s) for s in steps])
     observed = np.log2(err[:-1] / err[1:])
+    print(f"\n[measured] {integrator}: errors {err}, observed orders {observed}")
     assert np.all(err[1:] < err[:-1]), err
     assert np.min(observed) > order - 0.3, (err, observed)
 

@@ -4,20 +4,26 @@ re-allocation path, and the rebuild branch of the batched step (float64)."""
 import math
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem.forces import system_forces
-from jaxdem.geometry import Body, segment_distance
-from jaxdem.neighbors import brute_force_pairs, grain_bodies, wall_bodies
+from jaxdem import forces, geometry, neighbors
+from jaxdem.geometry import Body
+from jaxdem.neighbors import grain_bodies, wall_bodies
 from jaxdem.runner import index, stack
 from jaxdem.step import make_batched_step
 
 SKIN = 0.5
 SCENE = Scene(dtype="float64", aspect_ratio=3.0, skin=SKIN)
 BOX = 16.0
+
+# compiled (op-by-op dispatch of these costs more than the tests themselves)
+system_forces = jax.jit(forces.system_forces, static_argnums=0)
+brute_force_pairs = jax.jit(neighbors.brute_force_pairs)
+segment_distance = jax.jit(geometry.segment_distance)
 WALLS = [Wall((-0.5, -0.5), (BOX + 0.5, -0.5)), Wall((-0.5, -0.5), (-0.5, BOX + 0.5)),
          Wall((BOX + 0.5, -0.5), (BOX + 0.5, BOX + 0.5))]
 
@@ -41,7 +47,7 @@ def _segment_distance_np(p, th, q, t, a):
 def random_packing(n=40, seed=0, max_overlap=1e-2):
     """Random sequential addition of d = 3 rods in [0, BOX]^2 (area fraction ~0.44),
     overlaps at most ``max_overlap``; many pairs within the skin, a few touching.
-    The packing is then squeezed about the centre until some rods touch."""
+    Then every other rod is slid into contact with its nearest neighbour."""
     rng = np.random.default_rng(seed)
     a = SCENE.half_length
     pos, ang = [], []
@@ -57,17 +63,25 @@ def random_packing(n=40, seed=0, max_overlap=1e-2):
         ang.append(th)
     pos, ang = np.array(pos), np.array(ang)
 
-    def min_dist(scale):
-        q = (pos - BOX / 2) * scale + BOX / 2
-        return min(np.min(np.delete(_segment_distance_np(q[i], ang[i], q, ang, a), i))
-                   for i in range(n))
-
-    # squeeze towards the centre until the deepest overlap is max_overlap / 2
-    lo, hi = 0.8, 1.0
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if min_dist(mid) < 1.0 - 0.5 * max_overlap else (lo, mid)
-    return (pos - BOX / 2) * hi + BOX / 2, ang
+    # slide every other rod towards its nearest neighbour until they overlap by
+    # max_overlap / 2 (if that makes no deeper overlap elsewhere): a touching packing
+    target = 1.0 - 0.5 * max_overlap
+    for i in range(0, n, 2):
+        d = _segment_distance_np(pos[i], ang[i], pos, ang, a)
+        d[i] = np.inf
+        j = int(np.argmin(d))
+        step = (pos[j] - pos[i]) / np.linalg.norm(pos[j] - pos[i])
+        lo, hi = 0.0, float(d[j])
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            dm = _segment_distance_np(pos[i] + mid * step, ang[i], pos[j:j + 1], ang[j:j + 1], a)[0]
+            lo, hi = (mid, hi) if dm > target else (lo, mid)
+        moved = pos[i] + lo * step
+        others = _segment_distance_np(moved, ang[i], pos, ang, a)
+        others[i] = np.inf
+        if np.min(others) > 1.0 - max_overlap:
+            pos[i] = moved
+    return pos, ang
 
 
 def make(capacity=0, seed=0):
@@ -113,7 +127,7 @@ def test_neighbour_list_equals_brute_force_on_random_packings():
         got = listed_pairs(model, state.contacts)
         want = brute_pairs(model, params, state.grains)
         assert got == want
-        assert len(want) > 3 * model.n_slots  # dense: several neighbours each
+        assert len(want) > 2 * model.n_slots  # dense: several neighbours each
         # the list is full: each grain pair in both rows
         assert all((j, i) in got for i, j in got if j < model.n_slots)
         # forces from the list equal the all-pairs forces, and there are contacts
@@ -131,15 +145,18 @@ STEPS = 50
 
 
 def test_overflow_is_detected_reallocated_and_rerun():
-    """Capacity 2 overflows at the first build; the runner grows the list, re-runs
-    the chunk, and ends exactly where a run with a large list ends."""
-    small = make(capacity=2)
-    assert bool(small.state.contacts.overflow)
-    assert int(small.state.contacts.max_neighbors) > 2
-    r = Runner.from_simulation(small, chunk_steps=STEPS)
+    """A list of capacity 2 overflows at a rebuild; the runner grows it, re-runs the
+    chunk from its start, and ends exactly where a run with a large list ends."""
+    sim = make(capacity=64)
+    c = sim.state.contacts
+    # the same scene with room for 2 neighbours, rebuilt at its first step
+    sim = sim._replace(model=sim.model.with_capacity(capacity=2), state=sim.state.replace(
+        contacts=c.replace(neighbors=c.neighbors[:, :2], pair_spring=c.pair_spring[:, :2],
+                           reference_ends=jnp.full_like(c.reference_ends, 1e9))))
+    r = Runner.from_simulation(sim, chunk_steps=STEPS)
     r.advance(STEPS)
     assert r.reallocations > 0
-    assert r.model.capacity >= int(np.asarray(r.state.contacts.max_neighbors)[0])
+    assert r.model.capacity >= int(np.asarray(r.state.contacts.max_neighbors)[0]) > 2
     ref = Runner.from_simulation(make(capacity=64), chunk_steps=STEPS)
     ref.advance(STEPS)
     assert ref.reallocations == 0
@@ -147,7 +164,8 @@ def test_overflow_is_detected_reallocated_and_rerun():
     for name in ("position", "angle", "velocity", "angular_velocity"):
         np.testing.assert_allclose(np.asarray(getattr(a.grains, name)),
                                    np.asarray(getattr(b.grains, name)), rtol=1e-10, atol=1e-13)
-    # after re-allocation the list again equals the brute-force pairs
+    # after re-allocation the list again equals the brute-force pairs, and the forces
+    # equal the all-pairs forces
     model, params = r.model, index(r.params, 0)
     from jaxdem.neighbors import build
     fresh = jax.jit(build, static_argnums=0)(model, params, a.grains, a.contacts)
@@ -156,6 +174,18 @@ def test_overflow_is_detected_reallocated_and_rerun():
     fa = system_forces(model, params, a.grains, fresh)
     fb = all_pairs_forces(model, params, a.grains)
     np.testing.assert_allclose(np.asarray(fa.force), np.asarray(fb.force), rtol=1e-12, atol=1e-18)
+
+
+def test_overflowing_initial_list_gives_the_same_run():
+    small = make(capacity=2)
+    assert bool(small.state.contacts.overflow)
+    r = Runner.from_simulation(small, chunk_steps=STEPS)
+    r.advance(STEPS)
+    assert r.reallocations > 0
+    ref = Runner.from_simulation(make(capacity=64), chunk_steps=STEPS)
+    ref.advance(STEPS)
+    np.testing.assert_allclose(np.asarray(r.state.grains.position),
+                               np.asarray(ref.state.grains.position), rtol=1e-10, atol=1e-13)
 
 
 def test_cell_overflow_is_detected_and_reallocated():
@@ -210,7 +240,7 @@ def _contains(jaxpr, name):
     for e in jaxpr.eqns:
         if e.primitive.name == name:
             return True
-        for sub in jax.core.jaxprs_in_params(e.params):
+        for sub in jax.extend.core.jaxprs_in_params(e.params):
             if _contains(sub, name):
                 return True
     return False

@@ -2,10 +2,16 @@
 changes nothing, a killed sweep resumes to the same result, bad files are refused.
 
 The grid is sweeps/tiny.toml (4 points: d in {2, 3} x Bo_g in {0, 1e3}, 40
-grains each). One straight-through run of it (module fixture) is the reference
-for every comparison, so the file compiles: the batch chunk and measurement
-(B = 4), a B = 1 chunk on the grid's static model (shared by the four points
-run alone), and one point's own model (run exactly as ``jaxdem deposit`` runs it).
+grains each, two points per device and batch). One straight-through run of it
+(module fixture) is the reference for every comparison.
+
+Bit-for-bit equality holds between programs with the same per-device batch:
+XLA's CPU code for a batch of one and a batch of two differ in roundoff (one
+ulp first seen near step 1200 of this grid), which a deposition amplifies
+about tenfold every 250 steps. So a point alone with B = 1 is compared step by
+step over a short horizon, and alone in its own batch (copies of itself, the
+sweep's compiled program) over the whole run; the sharded run (one batch of
+four, two per device) against the unsharded one (two batches of two).
 Subprocesses share the persistent compilation cache of tests/conftest.py.
 """
 
@@ -22,7 +28,7 @@ import pytest
 from jaxdem import io
 from jaxdem.measure import measure
 from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner, stack
+from jaxdem.runner import Runner
 from jaxdem.scene import ConfigError
 from jaxdem.sweep import (batch_simulation, grid_model, load_sweep, main, parse_sweep,
                           parts_path, run_sweep)
@@ -31,10 +37,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, "sweeps", "tiny.toml")
 CACHE = os.path.join(ROOT, ".pytest_cache", "jax")
 
-# float32 positions in widths of a pile ~20 w tall: summation order may differ
-# between the batched and the single programs (neighbour slots, rebuild times)
-ATOL = {"float32": 2e-4, "float64": 1e-8}
-RTOL = {"float32": 1e-4, "float64": 1e-8}
+# positions [w] of piles ~15 w tall, angles [rad], velocities / largest speed
+ATOL = {"float32": 1e-5, "float64": 1e-12}
+RTOL = {"float32": 1e-5, "float64": 1e-12}
 
 
 def _snapshot(state):
@@ -59,11 +64,11 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def straight(tiny, tmp_path_factory):
-    """The tiny grid run straight through as one batch, with a trace per chunk."""
+    """The tiny grid run straight through (two batches of two), traced per chunk."""
     out = str(tmp_path_factory.mktemp("sweep") / "tiny.h5")
     trace = []
-    result = run_sweep(tiny, out, progress=False, on_chunk=lambda r, k: trace.append(
-        _snapshot(r.state)))
+    result = run_sweep(tiny, out, progress=False,
+                       on_chunk=lambda r, k: trace.append((k, _snapshot(r.state))))
     return result, trace, io.read_result(out)
 
 
@@ -71,75 +76,84 @@ def _assert_close(a, b, dtype, what):
     np.testing.assert_allclose(a, b, rtol=RTOL[dtype], atol=ATOL[dtype], err_msg=what)
 
 
+def _compare(row: dict, snap: dict, j: int, dtype, what: str):
+    """Row ``j`` of a snapshot against one point's row of the sweep's snapshot."""
+    assert int(row["step"]) == int(snap["step"][j]), what
+    assert np.array_equal(row["active"], snap["active"][j]), what
+    act = row["active"]
+    speed = float(np.max(np.abs(row["velocity"][act]), initial=0.0)) + 1e-30
+    _assert_close(row["position"][act], snap["position"][j][act], dtype, what + " position")
+    _assert_close(row["angle"][act], snap["angle"][j][act], dtype, what + " angle")
+    _assert_close(row["velocity"][act] / speed, snap["velocity"][j][act] / speed, dtype,
+                  what + " velocity")
+
+
+def _same_measurements(found: dict, data: dict, i: int, j: int, what: str):
+    for key, value in found.items():
+        value, stored = np.asarray(value), data["measure/" + key]
+        if not key.endswith(("_depth", "_bins")):
+            value, stored = value[j], stored[i]
+        if value.dtype.kind in "biu":
+            assert np.array_equal(stored, value), f"{what}: {key}"
+        else:
+            np.testing.assert_allclose(stored, value, rtol=1e-5, atol=1e-7, equal_nan=True,
+                                       err_msg=f"{what}: {key}")
+
+
+HORIZON = 1000  # steps
+
+
 def test_every_point_equals_the_point_run_alone(tiny, straight):
+    """Alone in its batch (copies of itself, the program the sweep ran): equal at
+    every chunk of the whole run and in every final measurement. Alone as
+    ``jaxdem deposit`` runs it (B = 1, its own static model: a differently
+    compiled program): step for step over the first HORIZON steps."""
     result, trace, data = straight
     dtype = tiny.scenes[0].dtype
-    assert result.layout.batch_size == 4 and len(result.layout.batches) == 1
+    assert result.layout.batch_size == 2 and result.layout.batches == ((0, 1), (2, 3))
     assert data["aspect"].tolist() == [2.0, 2.0, 3.0, 3.0]
     assert data["bond"].tolist() == [0.0, 1e3, 0.0, 1e3]
     assert data["attrs"]["config"] == tiny.text
+    assert np.all(np.isfinite(data["measure/order"]))
+    assert np.all(np.isfinite(data["measure/coordination"]))
     model = grid_model(tiny.scenes)
-    singles = []
     for i, scene in enumerate(tiny.scenes):
+        k, j = divmod(i, result.layout.batch_size)
+        sweep_trace = [snap for kk, snap in trace if kk == k]
         own = []
-        sim = batch_simulation([scene], model)
+        sim = batch_simulation([scene, scene], model)
         runner = Runner(sim.model, sim.params, sim.state, chunk_steps=tiny.chunk_steps,
                         progress=lambda r: own.append(_snapshot(r.state)))
         runner.run_deposition()
-        assert len(own) >= 10, "the horizon should span many chunks"
-        # chunk for chunk (every chunk_steps steps) until this point finished
+        assert 10 <= len(own) <= len(sweep_trace)
         for c, snap in enumerate(own):
-            row = {k: v[i] for k, v in trace[c].items()}
-            assert int(row["step"]) == int(snap["step"][0])
-            assert np.array_equal(row["active"], snap["active"][0]), f"point {i} chunk {c}"
-            act = row["active"]
-            for key in ("position", "angle", "velocity"):
-                scale = 1.0 if key != "velocity" else float(np.max(np.abs(row[key][act])) + 1e-30)
-                _assert_close(row[key][act] / scale, snap[key][0][act] / scale, dtype,
-                              f"point {i} chunk {c} {key}")
+            row = {key: v[j] for key, v in sweep_trace[c].items()}
+            for copy in range(2):
+                _compare(row, snap, copy, dtype, f"point {i} chunk {c}")
         assert int(runner.steps[0]) == int(data["steps"][i])
         assert bool(runner.state.feed.relaxed[0]) == bool(data["relaxed"][i])
-        singles.append(runner)
+        found = measure(runner.model, runner.params, runner.state)
+        _same_measurements(found, data, i, 0, f"point {i}")
 
-    # final measurements of the points run alone (measured as one stacked batch:
-    # the measurement is per scene) equal the sweep's
-    alone = stack([_as_sim(r) for r in singles])
-    found = {k: np.asarray(v) for k, v in measure(alone.model, alone.params, alone.state).items()}
-    assert np.all(np.isfinite(data["measure/order"]))
-    assert np.all(np.isfinite(data["measure/coordination"]))
-    for key, value in found.items():
-        stored = data["measure/" + key]
-        if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
-            assert np.array_equal(stored, value), key
-        else:
-            np.testing.assert_allclose(stored, value, rtol=1e-3, atol=1e-5 * (
-                1.0 + np.nanmax(np.abs(value), initial=0.0)), equal_nan=True, err_msg=key)
-
-    # one point exactly as `jaxdem deposit` runs it: its own static model (a
-    # smaller cell table than the grid's, which d = 3 sets)
-    point = 1
-    scene = tiny.scenes[point]
-    own = prepare_deposition(scene)
-    assert own.model.cell_capacity < model.cell_capacity
-    runner = Runner.from_simulation(own, chunk_steps=tiny.chunk_steps)
-    runner.run_deposition()
-    assert int(runner.steps[0]) == int(data["steps"][point])
-    act = data["state/active"][point]
-    assert np.array_equal(np.asarray(runner.state.grains.active[0]), act)
-    for key in ("position", "angle"):
-        _assert_close(np.asarray(getattr(runner.state.grains, key)[0])[act],
-                      data["state/" + key][point][act], dtype, f"alone: {key}")
-
-
-def _as_sim(runner):
-    from jaxdem.model import Simulation
-    from jaxdem.runner import index
-
-    return Simulation(runner.model, index(runner.params, 0), index(runner.state, 0))
+    # point 0 (Bo_g = 0) alone exactly as `jaxdem deposit` runs it: its own model
+    # traces no cohesion and has a smaller cell table than the grid's
+    scene = tiny.scenes[0]
+    own_sim = prepare_deposition(scene)
+    assert not own_sim.model.cohesion and own_sim.model.cell_capacity < model.cell_capacity
+    own = []
+    runner = Runner.from_simulation(own_sim, chunk_steps=tiny.chunk_steps,
+                                    progress=lambda r: own.append(_snapshot(r.state)))
+    runner.advance(HORIZON)
+    sweep_trace = [snap for kk, snap in trace if kk == 0]
+    for c, snap in enumerate(own):
+        row = {key: v[0] for key, v in sweep_trace[c].items()}
+        _compare(row, snap, 0, dtype, f"alone, chunk {c}")
+    assert int(own[-1]["active"][0].sum()) >= 5  # the horizon spans several grains' impacts
 
 
 def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
-    """Two host devices: same results, each device holds half of the batch."""
+    """Two host devices: one batch of four (two per device) gives the unsharded
+    sweep's results (two batches of two), and each device holds half the batch."""
     result, _, data = straight
     out = str(tmp_path / "sharded.h5")
     code = textwrap.dedent(f"""
@@ -149,6 +163,7 @@ def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
         leaf = r.state.grains.position
         print(json.dumps(dict(
             devices=len(jax.devices()), n_devices=r.n_devices, batch=r.layout.batch_size,
+            batches=len(r.layout.batches),
             shards=[list(s.data.shape) for s in leaf.addressable_shards],
             shard_devices=sorted(s.device.id for s in leaf.addressable_shards),
             spec=str(leaf.sharding.spec))))
@@ -159,33 +174,35 @@ def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     n = data["state/position"].shape[1]
-    assert info["devices"] == 2 and info["n_devices"] == 2 and info["batch"] == 4
+    assert info["devices"] == 2 and info["n_devices"] == 2
+    assert info["batch"] == 4 and info["batches"] == 1
     assert info["shards"] == [[2, n, 2], [2, n, 2]]
     assert info["shard_devices"] == [0, 1]
     assert "batch" in info["spec"]
     sharded = io.read_result(out)
     dtype = tiny.scenes[0].dtype
     assert np.array_equal(sharded["steps"], data["steps"])
-    assert np.array_equal(sharded["state/active"], data["state/active"])
+    assert np.array_equal(sharded["relaxed"], data["relaxed"])
     act = data["state/active"]
+    assert np.array_equal(sharded["state/active"], act)
     _assert_close(sharded["state/position"][act], data["state/position"][act], dtype, "position")
-    for key in ("packing_fraction", "order", "janssen_sigma_m", "janssen_hs_over_w",
-                "density_profile", "orientation_hist"):
-        np.testing.assert_allclose(sharded["measure/" + key], data["measure/" + key], rtol=1e-3,
-                                   atol=1e-6, equal_nan=True, err_msg=key)
+    _assert_close(sharded["state/angle"][act], data["state/angle"][act], dtype, "angle")
+    found = {k.split("/", 1)[1]: v for k, v in sharded.items() if k.startswith("measure/")}
+    for i in range(4):
+        _same_measurements({k: v if k.endswith(("_depth", "_bins")) else v[i:i + 1]
+                            for k, v in found.items()}, data, i, 0, f"sharded point {i}")
 
 
 def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
-    """SIGKILL after a few chunks (checkpoint every chunk), then --resume."""
+    """SIGKILL in the second batch (checkpoint every chunk), then --resume."""
     result, trace, data = straight
     out = str(tmp_path / "killed.h5")
-    kill_at = len(trace) // 2
     code = textwrap.dedent(f"""
         import os, signal
         from jaxdem.sweep import load_sweep, run_sweep
         def on_chunk(runner, k, count=[0]):
-            count[0] += 1
-            if count[0] == {kill_at}:
+            count[0] += k == 1
+            if count[0] == 10:
                 os.kill(os.getpid(), signal.SIGKILL)
         sweep = load_sweep({TINY!r}).replace_options(checkpoint_seconds=0.0)
         run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
@@ -249,6 +266,7 @@ def test_cli_refuses_before_compiling(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["bad.toml"]
 
 
+@pytest.mark.filterwarnings("ignore:dtype. float32 spacing:RuntimeWarning")
 def test_shipped_sweep_files():
     """paper.toml: the paper's 12 points at 6000 grains, float64 (float32 refused:
     the box is too tall to resolve the cohesion range); quick.toml: same grid."""

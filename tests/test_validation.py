@@ -56,15 +56,11 @@ def test_wrong_integer_types_are_refused(field, value):
     refused(field, lambda: Scene(**{field: value}))
 
 
-@pytest.mark.xfail(strict=True, reason="scene.py (lead): a non-number in a float field reaches a "
-                   "comparison and raises TypeError instead of ConfigError")
 @pytest.mark.parametrize("field,value", [("aspect_ratio", "3"), ("bond_number", None), ("mu", [0.5])])
 def test_non_numbers_in_float_fields_are_refused(field, value):
     refused(field, lambda: Scene(**{field: value}))
 
 
-@pytest.mark.xfail(strict=True, reason="scene.py (lead): booleans pass as numbers (True == 1.0) "
-                   "and bool fields take any value")
 @pytest.mark.parametrize("field,value", [("aspect_ratio", True), ("wall_cohesion", "yes"),
                                          ("wall_cohesion", 1)])
 def test_booleans_and_numbers_are_not_confused(field, value):
@@ -102,9 +98,6 @@ def test_toml_and_dict_input_is_checked():
 GOOD = dict(position=[[0.0, 0.0]], angle=[0.0])
 
 
-@pytest.mark.xfail(strict=True, reason="model.py (lead): prepare_configuration does not validate "
-                   "its arrays (NaN, shapes, negative dt or half-length, bad walls are accepted or "
-                   "fail with numpy errors)")
 @pytest.mark.parametrize("field,changes", [
     ("position", dict(position=[[math.nan, 0.0]])),
     ("angle", dict(angle=[0.0, 1.0])),

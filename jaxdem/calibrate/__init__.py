@@ -20,7 +20,8 @@ same numbers as in the :class:`~jaxdem.scene.Scene`.
 from .experiments import (FRICTION_SCENE, PACKING_SCENE, RESTITUTION_SCENE, friction_experiment,
                           loose_configuration, packing_experiment, proxy_volume_fraction,
                           restitution_experiment)
-from .fit import Calibration, Evaluation, Experiment, bisection, calibrate, evaluate, finite_difference
+from .fit import (Calibration, Evaluation, Experiment, bisection, calibrate, evaluate,
+                  finite_difference)
 from .report import main, plot_loss_curve, run, write_report
 from .study import horizon_study
 

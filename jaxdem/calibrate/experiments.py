@@ -39,9 +39,11 @@ RESTITUTION_SCENE = Scene(aspect_ratio=2.0, k_n=1e2, dtype="float64")
 FRICTION_SCENE = Scene(aspect_ratio=5.0, k_n=1e2, gamma_t=1e3, mu=0.5, dtype="float64")
 # k_n softened to 1 N/m^1.5 (largest overlaps about 2 % of w) so that the
 # settling fits a few thousand steps
-# Bo_g = 10: cohesion is traced (static); its value is the calibrated leaf
+# Bo_g = 10: cohesion is traced (static); its value is the calibrated leaf.
+# neighbor_capacity fixed: the list is sized for the settled packing, not from the
+# loose start, and every seed of the batch needs the same static capacity
 PACKING_SCENE = Scene(aspect_ratio=2.0, k_n=1.0, box_width_factor=8.0, mu=0.5, skin=0.4,
-                      bond_number=10.0, dtype="float32")
+                      bond_number=10.0, neighbor_capacity=10, dtype="float32")
 
 
 # ---- experiment 1: restitution of a head-on collision --------------------------------
@@ -152,7 +154,8 @@ def _segment_gaps(x, y, c, s, a, others):
         point_segment(ox + oa * oc, oy + oa * os_, x, y, c, s, a)])
     # properly crossing cores
     side = lambda qx, qy, uc, us, px, py: uc * (py - qy) - us * (px - qx)  # noqa: E731
-    s1 = side(x, y, c, s, ox - oa * oc, oy - oa * os_) * side(x, y, c, s, ox + oa * oc, oy + oa * os_)
+    s1 = (side(x, y, c, s, ox - oa * oc, oy - oa * os_)
+          * side(x, y, c, s, ox + oa * oc, oy + oa * os_))
     s2 = side(ox, oy, oc, os_, x - a * c, y - a * s) * side(ox, oy, oc, os_, x + a * c, y + a * s)
     return np.where((s1 < 0) & (s2 < 0), 0.0, d)
 

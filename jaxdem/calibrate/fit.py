@@ -206,7 +206,8 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
         updates, opt_state = opt.update(jnp.asarray(grad), opt_state)
         x = optax.apply_updates(x, updates)
     if fallbacks:
-        notes.insert(0, f"finite-difference slope used in {fallbacks} of {len(hist['value'])} steps")
+        steps = len(hist["value"])
+        notes.insert(0, f"finite-difference slope used in {fallbacks} of {steps} steps")
     method = "adam" + (f" ({'; '.join(notes)})" if notes else "")
     rel = abs(ev.observable - target) / abs(target)
     if rel > tolerance and bracket is not None:

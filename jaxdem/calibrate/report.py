@@ -12,6 +12,8 @@ from typing import Optional
 
 import numpy as np
 
+from ..differentiable import StaleNeighborListError
+from ..errors import CapacityError, SimulationError
 from ..scene import ConfigError
 from .experiments import (PACKING_SCENE, friction_experiment, packing_experiment,
                           restitution_experiment)
@@ -77,7 +79,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="jaxdem calibrate", description="Calibrate a contact parameter by gradients through the simulation.")
+    p = _Parser(prog="jaxdem calibrate",
+                description="Fit a contact parameter by gradients through the simulation.")
     sub = p.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
     common = dict(lr=("--lr", float, 0.15, "Adam learning rate on log(parameter)"),
                   iters=("--max-iter", int, 200, "optimiser iterations at most"))
@@ -100,12 +103,13 @@ def _parser() -> argparse.ArgumentParser:
             (1.5, "initial mu"), 0.02)
     q.add_argument("--reference-mu", type=float, default=0.5,
                    help="mu whose distance is the target when --target is not given")
-    q = add("packing", "mu (or Bo_g) giving a target volume fraction of a settled loose packing",
+    q = add("packing", "Bo_g (or mu) giving a target volume fraction of a settled loose packing",
             (None, "volume fraction proxy phi_cm (default: the one at --reference)"),
             (None, "initial parameter value (default: reference x 3)"), 0.005)
-    q.add_argument("--parameter", choices=("mu", "bond"), default="mu")
+    q.add_argument("--parameter", choices=("bond", "mu"), default="bond",
+                   help="fit Bo_g (default) or mu")
     q.add_argument("--reference", type=float, default=None,
-                   help="parameter value whose phi_cm is the target (default mu 0.5 / Bo_g 10)")
+                   help="parameter value whose phi_cm is the target (default Bo_g 20 / mu 0.5)")
     q.add_argument("--grains", type=int, default=48, help="grains per configuration")
     q.add_argument("--seeds", type=int, default=4, help="configurations averaged (vmap)")
     q.add_argument("--horizon", type=float, default=1.5, help="free-fall times integrated")
@@ -137,7 +141,7 @@ def _validate(args):
         if args.grains < 2 or args.seeds < 1:
             raise ConfigError(f"grains/seeds: need >= 2 grains and >= 1 seed, got "
                               f"{args.grains}/{args.seeds}")
-    from .cli import check_output_dir
+    from ..cli import check_output_dir
 
     check_output_dir(args.out, "out")
 
@@ -184,7 +188,11 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
     args.argv = argv
-    result = run(args)
+    try:
+        result = run(args)
+    except (SimulationError, CapacityError, StaleNeighborListError) as exc:
+        print(f"jaxdem calibrate {args.experiment}: failed: {exc}", file=sys.stderr)
+        return 1
     print(f"{result.experiment}: {result.parameter} = {result.value:.6g} "
           f"{UNITS.get(result.parameter, '')} gives {result.observable:.6g} "
           f"(target {result.target:.6g}, relative error {result.relative_error:.2%}, "

@@ -124,7 +124,8 @@ def horizon_study(exp: Experiment, value: float, n_segments: int = 20,
         finite_difference={str(h): v.tolist() for h, v in fd.items()},
         grid=grid.tolist(), grid_observable=curves.tolist(), grid_slope=grid_slope.tolist(),
         position_tangent=growth.tolist(),
-        sign_agreement={str(h): float(np.mean(np.sign(v) == np.sign(exact))) for h, v in fd.items()},
+        sign_agreement={str(h): float(np.mean(np.sign(v) == np.sign(exact)))
+                        for h, v in fd.items()},
         seconds=time.perf_counter() - t0)
     if out is not None:
         os.makedirs(out, exist_ok=True)
