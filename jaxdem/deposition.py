@@ -104,18 +104,23 @@ def kinetic_energy(state: SimState):
 
 
 def progress(params: Params, state: SimState) -> SimState:
-    """Track the feeding kinetic energy and decide relaxation (after a step)."""
+    """Track the feeding kinetic energy and decide relaxation (after a step).
+
+    The reference is the largest mean kinetic energy seen so far: the value
+    while grains rain onto the pile, the fall of the last ones included (a mean
+    over the feeding steps alone would be dominated by the first, slow grains
+    when the feed is fast). Relaxed: fed, and the mean kinetic energy below
+    ``relax_threshold`` times that reference.
+    """
     feed = state.feed
     ke = state.kinetic_energy
     feeding = feed.inserted < params.n_target
     just_fed = (~feeding) & (feed.feed_end_step < 0)
     feed_end = jnp.where(just_fed, state.step, feed.feed_end_step)
-    ke_sum = feed.ke_feed_sum + jnp.where(feeding, ke, 0.0)
-    ke_steps = feed.ke_feed_steps + feeding.astype(jnp.int32)
-    reference = ke_sum / jnp.maximum(ke_steps, 1)
+    reference = jnp.maximum(feed.ke_reference, ke)
     relaxed = (~feeding) & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
-    feed = feed.replace(ke_feed_sum=ke_sum, ke_feed_steps=ke_steps, feed_end_step=feed_end,
+    feed = feed.replace(ke_reference=reference, feed_end_step=feed_end,
                         relaxed=feed.relaxed | relaxed, done=feed.done | relaxed | out_of_time)
     return state.replace(feed=feed)
 
@@ -125,8 +130,7 @@ def empty_feed(seed: int) -> Feed:
         key=jax.random.PRNGKey(seed),
         inserted=jnp.array(0, jnp.int32),
         next_insert=jnp.array(0, jnp.int32),
-        ke_feed_sum=jnp.array(0.0),
-        ke_feed_steps=jnp.array(0, jnp.int32),
+        ke_reference=jnp.array(0.0),
         feed_end_step=jnp.array(-1, jnp.int32),
         relaxed=jnp.array(False),
         done=jnp.array(False),

@@ -215,7 +215,7 @@ def _empty_grains(n: int, dtype, gear: bool) -> Grains:
 
 def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
     feed = empty_feed(seed)
-    feed = feed.replace(ke_feed_sum=jnp.asarray(0.0, dtype))
+    feed = feed.replace(ke_reference=jnp.asarray(0.0, dtype))
     return SimState(
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
         step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),

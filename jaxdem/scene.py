@@ -56,7 +56,7 @@ class Scene:
         drop_height: [w], for ``insertion = "surface"``.
         insert_speed: largest random initial speed [m/s].
         relax_threshold: relaxed when mean kinetic energy < threshold x its
-            mean value during feeding.
+            value during feeding (the largest mean kinetic energy of the run).
         max_relax_time: simulated time allowed for relaxation after feeding [s].
         seed: PRNG seed; the same seed reproduces a run exactly.
     Numerics:

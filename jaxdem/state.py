@@ -116,8 +116,7 @@ class Feed:
     key: jnp.ndarray  # PRNG key
     inserted: jnp.ndarray  # int32, grains inserted so far
     next_insert: jnp.ndarray  # int32, step of the next insertion attempt
-    ke_feed_sum: jnp.ndarray  # sum over feeding steps of the mean kinetic energy [J-like]
-    ke_feed_steps: jnp.ndarray  # int32
+    ke_reference: jnp.ndarray  # largest mean kinetic energy seen [kg w^2/s^2]
     feed_end_step: jnp.ndarray  # int32, step at which feeding finished (-1 before)
     relaxed: jnp.ndarray  # bool
     done: jnp.ndarray  # bool, relaxed or out of relaxation steps

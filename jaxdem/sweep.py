@@ -27,6 +27,14 @@ batch in progress, :mod:`jaxdem.checkpoint`, every ``checkpoint_seconds`` and
 on Ctrl-C / SIGTERM). ``resume=True`` continues from them bit for bit; both are
 removed once ``OUT`` is written. The result is the SPEC 5 layout with one row
 per grid point in grid order; its ``config`` attribute is the sweep's TOML text.
+
+Reproducibility: a point's trajectory does not depend on the other points of
+its batch nor on its row, bit for bit (each scene keeps its own neighbour-list
+schedule). It does depend, at the roundoff level, on the batch size per device
+(XLA compiles a batch of one and a batch of two differently), and a deposition
+amplifies roundoff; so the same sweep with another ``max_batch`` or device
+count agrees statistically, not bit for bit. A resumed sweep keeps the batch
+layout of its checkpoint.
 """
 
 from __future__ import annotations
@@ -615,8 +623,12 @@ def summary(sweep: Sweep, result: SweepResult) -> str:
         lines.append(row + f"{bool(d['relaxed'][i])!s:>9}{int(d['steps'][i]):>9}")
     wall = result.wall_seconds
     rate = result.slot_steps / wall if wall > 0 else math.nan
-    lines.append(f"{sweep.n_points} points in {len(result.layout.batches)} batch(es) of "
-                 f"{result.layout.batch_size} on {result.n_devices} device(s); "
+    lay = result.layout
+    memory = (f" (measured {lay.per_point_bytes / 2**20:.1f} MiB per point, "
+              f"{lay.available_bytes / 2**30:.1f} GiB available per device)"
+              if lay.per_point_bytes else "")
+    lines.append(f"{sweep.n_points} points in {len(lay.batches)} batch(es) of "
+                 f"{lay.batch_size} on {result.n_devices} device(s){memory}; "
                  f"{wall:.1f} s integrating, {rate:,.0f} rod-steps/s (slots, padding included); "
                  f"wrote {result.path}")
     return "\n".join(lines)

@@ -88,7 +88,7 @@ def test_extreme_deposition_relaxes_with_small_overlaps(name):
 
 # --------------------------------------- 2. very long grains, very short-range cohesion
 LONG = Scene(aspect_ratio=30.0, bond_number=1e4, cohesion_range=1e-6, dtype="float64",
-             box_width_factor=1.5, gamma_t=1e3)
+             box_width_factor=1.5)  # the paper's k_n, damping and friction
 LONG_WALLS = box_walls(LONG, 40.0)
 # five d = 30 rods stacked 2 w apart with small tilts, falling and spinning (tips at ~60 w/s)
 LONG_POSITION = [[22.5, 1.0], [20.0, 3.0], [25.0, 5.0], [22.0, 7.0], [23.0, 9.0]]
@@ -136,17 +136,19 @@ def test_long_rods_short_range_cohesion_finite_listed_and_bounded():
     runner = Runner.from_simulation(sim, chunk_steps=CHUNK)
     p = index(runner.params, 0)
     e0, _ = _energy_and_bound(runner.model, p, index(runner.state, 0))
+    mass, _, _ = grain_constants(LONG)
+    mgw = mass * float(p.gravity)  # energy unit: one grain lifted by one width
     excess = []
     for _ in range(60):  # 0.067 s: the stack lands, the rods collide, spin and stick
         runner.advance(CHUNK)
         s = index(runner.state, 0)
         e, bound = _energy_and_bound(runner.model, p, s)
-        excess.append(float((e - e0 - bound) / e0))
+        excess.append(float((e - e0 - bound) / mgw))
         assert np.all(np.isfinite(np.asarray(s.grains.position)))
         assert np.all(np.isfinite(np.asarray(s.grains.velocity)))
-    # energy bounded: never more than the cohesive wells can have given back
-    print(np.round(excess, 4).tolist())
-    assert max(excess) < 1e-9, f"energy above its bound by {max(excess):.3g} E0"
+    # energy bounded: never more than the cohesive wells can have given back (undamped,
+    # the engine breaks this bound: see the issue-6 report)
+    assert max(excess) < 1e-8, f"energy above its bound by {max(excess):.3g} m g w"
     s = index(runner.state, 0)
     # no lost contacts: every pair closer than (skin - twice the largest endpoint move since
     # the last build) must be in the list; touching pairs (and cohesive ones) in particular
@@ -169,19 +171,17 @@ def test_long_rods_short_range_cohesion_finite_listed_and_bounded():
 
 # --------------------------------------------------- 3. time step beyond the stable limit
 def test_time_step_twice_the_stable_limit_warns_before_the_run():
-    stable = time_step(LONG).stable_dt
-    fast = LONG.replace(dt=2.0 * stable)
-    with pytest.warns(RuntimeWarning, match=r"dt: .* above the stable limit"):
-        prepare_deposition(Scene(aspect_ratio=5.0, n_grains=10, dt=2.0 * time_step(
-            Scene(aspect_ratio=5.0, n_grains=10)).stable_dt))
-    with pytest.warns(RuntimeWarning, match=r"above the stable limit"):
-        sim = long_rods(fast)
-    assert float(sim.params.dt) == pytest.approx(2.0 * stable)
-    # and no warning at the stable limit itself
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)
-        time_step(LONG.replace(dt=stable))
-        prepare_deposition(Scene(aspect_ratio=5.0, n_grains=10))
+    deposit = Scene(aspect_ratio=5.0, n_grains=10, dtype="float64")
+    for scene, prepare in ((deposit, prepare_deposition), (LONG, long_rods)):
+        stable = time_step(scene).stable_dt
+        assert stable == pytest.approx(time_step(scene).contact_time / 10.0)
+        with pytest.warns(RuntimeWarning, match=r"^dt: .* above the stable limit"):
+            sim = prepare(scene.replace(dt=2.0 * stable))
+        assert float(sim.params.dt) == pytest.approx(2.0 * stable)
+        with warnings.catch_warnings(record=True) as caught:  # at the limit itself: silent
+            warnings.simplefilter("always")
+            prepare(scene.replace(dt=stable))
+        assert not [w for w in caught if "stable limit" in str(w.message)]
 
 
 @pytest.mark.parametrize("factor", [2.0, 20.0])

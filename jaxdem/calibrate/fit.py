@@ -161,7 +161,7 @@ class Calibration(NamedTuple):
 def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
               learning_rate: float = 0.15, max_iter: int = 200, fd_step: Optional[float] = None,
               ad_patience: int = 2, bracket: Optional[tuple] = None,
-              bisect_iter: int = 12) -> Calibration:
+              bisect_iter: int = 12, progress: Optional[Callable] = None) -> Calibration:
     """Adam on ``log(parameter)`` until the observable is within ``tolerance`` (relative).
 
     Stops once the relative error is below ``tolerance / 4``; ``converged``
@@ -175,6 +175,7 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
             row the gradient is no longer computed.
         bracket: ``(low, high)`` parameter values; if Adam has not converged,
             bisection on the observable inside the bracket finishes the job.
+        progress: ``callable(iteration, value, observable, loss)`` after each step.
     """
     t0 = time.perf_counter()
     x = jnp.asarray(math.log(initial))
@@ -190,6 +191,8 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
         fd = finite_difference(exp, value, target, fd_step) if fd_step else math.nan
         for k, v in zip(hist, (value, loss, ev.observable, grad, fd)):
             hist[k].append(v)
+        if progress is not None:
+            progress(it, value, ev.observable, loss)
         if abs(ev.observable - target) <= 0.25 * tolerance * abs(target) and ev.valid:
             break
         if fd_step:

@@ -170,8 +170,15 @@ def run(args) -> Calibration:
         extra["reference"] = reference
         if args.study:
             extra["study"] = horizon_study(exp, reference, out=args.out)
+    def progress(it, value, observable, loss):
+        sys.stderr.write(f"\r{exp.name}: iteration {it}  {exp.value_name} = {value:.6g}  "
+                         f"observable = {observable:.6g} (target {target:.6g})  "
+                         f"loss = {loss:.3g}   ")
+        sys.stderr.flush()
+
     result = calibrate(exp, target, initial, args.tolerance, args.lr, args.max_iter,
-                       fd_step=fd_step, bracket=bracket)
+                       fd_step=fd_step, bracket=bracket, progress=progress)
+    sys.stderr.write("\n")
     write_report(result, exp, args.out, extra)
     return result
 

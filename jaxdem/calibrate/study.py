@@ -141,12 +141,17 @@ def _plot_study(study: dict, path: str):
 
     h = np.asarray(study["horizons"])
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
-    ax[0].plot(h, study["exact_derivative"], "k.-", label="exact (AD)")
-    for step, v in study["finite_difference"].items():
-        ax[0].plot(h, v, "--", label=f"central FD, step {step}")
-    ax[0].plot(h, study["grid_slope"], ":", lw=2, label="grid slope")
-    ax[0].set(xlabel="horizon [steps]", ylabel=f"d obs / d log {study['value_name']}")
-    ax[0].set_yscale("symlog", linthresh=1e-3)
+    series = [("exact (AD)", study["exact_derivative"], "k")]
+    series += [(f"central FD, step {k}", v, None) for k, v in study["finite_difference"].items()]
+    series += [("grid slope", study["grid_slope"], "r")]
+    for label, values, color in series:
+        v = np.asarray(values, float)
+        line, = ax[0].semilogy(h, np.abs(v), "-", color=color, label=label)
+        neg = v < 0
+        ax[0].plot(h[neg], np.abs(v[neg]), "o", mfc="none", color=line.get_color(), ms=4)
+        ax[0].plot(h[~neg], np.abs(v[~neg]), "o", color=line.get_color(), ms=3)
+    ax[0].set(xlabel="horizon [steps]",
+              ylabel=f"|d obs / d log {study['value_name']}| (open: negative)")
     ax[0].legend(fontsize=7)
     ax[1].semilogy(h, study["position_tangent"], "k.-")
     ax[1].set(xlabel="horizon [steps]", ylabel="rms d position / d log value [w]")
