@@ -65,6 +65,7 @@ STIFFNESS = {0.0: 10.0, 1e4: 100.0}
 DEFAULT = dict(integrator="verlet", dtype="float32", dt_fraction=20.0)
 REFERENCE = dict(integrator="gear", dtype="float64", dt_fraction=100.0)
 REFERENCE_SEEDS = (0, 1, 2)
+DEFAULT_SEEDS = (0, 1, 2)
 BONDS = {"bo0": 0.0, "bo1e4": 1e4}
 
 
@@ -92,6 +93,8 @@ def settings(quick: bool = False) -> list:
         add("feed", "150/s", feed_rate=150.0)
         for n in (50, 200):
             add("grains", f"N={n}", n_grains=n)
+        for seed in DEFAULT_SEEDS[1:]:  # seed 0 of the default is dt/verlet-f32-1/20
+            add("seeds", f"default-seed{seed}", seed=seed)
     if quick:
         for s in out:
             s["scene"].update(n_grains=max(12, s["scene"]["n_grains"] // 8), max_relax_time=0.02)
@@ -320,11 +323,16 @@ def _fmt(x, spec=".3g"):
     return format(x, spec)
 
 
-def _reference(runs, tag):
-    """Mean and sample standard deviation over the reference seeds, per quantity."""
+def _reference(runs, tag, which="reference"):
+    """Mean and sample standard deviation over the seeds of the reference (or the default)."""
     import numpy as np
 
-    refs = [r for n, r in runs.items() if n.startswith(f"{tag}/reference/") and not r.get("failed")]
+    if which == "reference":
+        refs = [r for n, r in runs.items() if n.startswith(f"{tag}/reference/")]
+    else:
+        refs = [r for n, r in runs.items()
+                if n.startswith(f"{tag}/seeds/") or n == f"{tag}/dt/verlet-f32-1/20"]
+    refs = [r for r in refs if not r.get("failed")]
     out = {"n": len(refs)}
     for key in ("phi", "order", "bottom_pressure", "max_overlap", "hs_over_w", "wall_s",
                 "particle_steps_per_s", "steps", "load_balance"):
@@ -353,7 +361,7 @@ def deposition_table(runs, tag) -> list:
             "err phi [%] | S | err S | p_bottom [N/m] | err p [%] | load balance | "
             "largest overlap [w] |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    order = ["reference", "dt", "integrator", "dtype", "stiffness", "feed", "grains"]
+    order = ["reference", "dt", "integrator", "dtype", "stiffness", "feed", "grains", "seeds"]
     rows = sorted((r for n, r in runs.items() if n.startswith(tag + "/")),
                   key=lambda r: (order.index(r["group"]), r["scene"]["integrator"],
                                  r["scene"]["dtype"], r["scene"]["dt_fraction"],
@@ -374,13 +382,20 @@ def deposition_table(runs, tag) -> list:
             f"{_fmt(e['order'], '+.3f')} | {_fmt(r['bottom_pressure'], '.3g')} | "
             f"{_fmt(e['bottom_pressure'], '+.0f')} | {_fmt(r['load_balance'], '.2f')} | "
             f"{_fmt(r['max_overlap'], '.2g')} |")
-    m = lambda key, spec: f"{_fmt(ref[key][0], spec)} +- {_fmt(ref[key][1], spec)}"  # noqa: E731
-    lines.append(f"| **reference mean +- seed std ({ref['n']} seeds)** | 1/100 | "
-                 f"{m('wall_s', '.0f')} | | | | {m('phi', '.4f')} | "
-                 f"+-{_fmt(100 * ref['phi'][1] / ref['phi'][0], '.1f')} | {m('order', '.3f')} | "
-                 f"+-{_fmt(ref['order'][1], '.3f')} | {m('bottom_pressure', '.3g')} | "
-                 f"+-{_fmt(100 * ref['bottom_pressure'][1] / abs(ref['bottom_pressure'][0]), '.0f')} | "
-                 f"{m('load_balance', '.2f')} | {m('max_overlap', '.2g')} |")
+    for which, label, frac in (("reference", "reference", 100), ("default", "default", 20)):
+        st = _reference(runs, tag, which)
+        if st["n"] < 2:
+            continue
+        m = lambda key, spec: f"{_fmt(st[key][0], spec)} +- {_fmt(st[key][1], spec)}"  # noqa: E731
+        e = _errors({k: st[k][0] for k, _, _ in QUANTITIES}, ref)
+        lines.append(
+            f"| **{label}: mean +- seed std ({st['n']} seeds)** | 1/{frac} | {m('wall_s', '.0f')} | "
+            f"| | | {m('phi', '.4f')} | {_fmt(e['phi'], '+.1f')} "
+            f"(std {_fmt(100 * st['phi'][1] / st['phi'][0], '.1f')}) | {m('order', '.3f')} | "
+            f"{_fmt(e['order'], '+.3f')} | {m('bottom_pressure', '.3g')} | "
+            f"{_fmt(e['bottom_pressure'], '+.0f')} "
+            f"(std {_fmt(100 * st['bottom_pressure'][1] / abs(st['bottom_pressure'][0]), '.0f')}) | "
+            f"{m('load_balance', '.2f')} | {m('max_overlap', '.2g')} |")
     return lines
 
 
@@ -405,14 +420,18 @@ def gas_table(runs) -> list:
 
 def recommendations(runs, tag) -> list:
     ref = _reference(runs, tag)
-    ok = [r for n, r in runs.items() if n.startswith(tag + "/") and r["group"] != "reference"
-          and not r.get("failed") and r["group"] != "grains" and math.isfinite(r.get("phi", math.nan))]
+    ok = [r for n, r in runs.items() if n.startswith(tag + "/")
+          and r["group"] not in ("reference", "grains", "seeds")
+          and not r.get("failed") and math.isfinite(r.get("phi", math.nan))]
     out = []
     phi, sd = ref["phi"]
     for label, limit in (("1 % of", 1.0), ("the seed scatter (1 std) of", 100 * sd / phi),
                          ("2 seed std of", 200 * sd / phi)):
         good = [r for r in ok if abs(_errors(r, ref)["phi"]) <= limit]
-        if good:
+        if limit < 100 * sd / phi:
+            out.append(f"- {limit:.1f} % is below the seed scatter ({100 * sd / phi:.1f} %): "
+                       "one run per setting cannot resolve it")
+        elif good:
             best = min(good, key=lambda r: r["wall_s"])
             out.append(f"- fastest within {label} the reference volume fraction "
                        f"({limit:.1f} %): **{best['group']}: {best['label']}** "
@@ -437,7 +456,7 @@ def plot(runs, path):
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 8), squeeze=False)
     colors = dict(reference="k", dt="C0", integrator="C1", dtype="C2", stiffness="C3",
-                  feed="C4", grains="C5")
+                  feed="C4", grains="C5", seeds="C6")
     for col, (tag, bond) in enumerate(BONDS.items()):
         ref = _reference(runs, tag)
         for row, (key, title, relative) in enumerate(QUANTITIES[:2]):

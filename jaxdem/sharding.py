@@ -13,7 +13,8 @@ Across hosts the same code runs under :func:`jax.distributed.initialize`:
 ``jax.devices()`` then lists every host's devices, every process builds the
 same (deterministic) host arrays and :func:`put_batch` hands each device its
 rows; :func:`to_host` gathers results back (``process_allgather``) and only
-process 0 writes files.
+process 0 writes files. (Not yet run across hosts: the runner's end-of-chunk
+flag reads, ``np.asarray`` of batch-sharded arrays, need replicated values there.)
 
 Every batch of a grid has the grid's static model (:func:`grid_model`) and the
 same size ``B`` (:func:`choose_layout`), so the grid compiles one chunk program.

@@ -231,6 +231,17 @@ def test_float32_refuses_a_tall_cohesive_box_and_float64_accepts_it():
 
 
 @jax.jit
+def test_float32_tall_box_without_cohesion_is_accepted_with_a_warning():
+    """Without cohesion only overlaps need resolving (1e-4 w): 600 w passes, with a warning
+    that the resting overlap under one grain's weight (~6e-6 w) is below the spacing."""
+    scene = COHESIVE.replace(bond_number=0.0)
+    with pytest.warns(RuntimeWarning, match=r"^dtype: float32 spacing .* resting overlap"):
+        check_precision(scene, 600.0)
+    with pytest.raises(ConfigError, match=r"cannot resolve overlaps"):
+        check_precision(scene, 1024.0)  # spacing 1.2e-4 w
+
+
+@jax.jit
 def _pair_overlap(position, angle):
     """Overlap of the deepest slot between two rods, in the inputs' dtype."""
     p = position

@@ -280,3 +280,24 @@ def test_shipped_sweep_files():
     assert {s.dtype for s in paper.scenes} == {"float64"}
     with pytest.raises(ConfigError, match="dtype"):
         parse_sweep(paper.text.replace('dtype = "float64"', 'dtype = "float32"'))
+
+
+def test_batch_size_from_measured_footprint():
+    """The footprint is the compiled program's memory_analysis; batches are the
+    most points per device that fit, a multiple of the device count, padded."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxdem import sharding as sh
+
+    x = jnp.ones((64, 1000), jnp.float32)
+    compiled = jax.jit(lambda a: jnp.sin(a) @ a.T).lower(x).compile()
+    assert sh.compiled_bytes(compiled) >= x.nbytes + 64 * 64 * 4  # argument + output
+    assert sh.available_bytes() > 0
+    mib = 2**20
+    assert sh.fit_batch(1 * mib, 10 * mib, 0.5, devices=2, n_points=30) == 10  # 5 per device
+    assert sh.fit_batch(1 * mib, 10 * mib, 0.5, devices=1, n_points=3) == 3  # the whole grid
+    assert sh.fit_batch(64 * mib, 10 * mib, 0.5, devices=2, n_points=30) == 2  # one per device
+    assert sh.padded_size(3, 2) == 4
+    assert sh.split(5, 2) == ((0, 1), (2, 3), (4,))
+    assert sh.pad_indices((4,), 2).tolist() == [4, 4]
