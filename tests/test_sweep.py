@@ -216,7 +216,13 @@ def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
     assert not os.path.exists(out + ".ckpt") and not os.path.exists(parts_path(out))
     again = io.read_result(out)
     for key, value in data.items():
-        if isinstance(value, np.ndarray):
+        if not isinstance(value, np.ndarray):
+            continue
+        if key.startswith("measure/"):
+            # the state is bit for bit; measurements of it may be reduced in another
+            # precision in the resumed process, so they agree to round-off
+            np.testing.assert_allclose(again[key], value, rtol=1e-6, atol=1e-12, err_msg=key)
+        else:
             assert np.array_equal(again[key], value, equal_nan=value.dtype.kind == "f"), key
     assert resumed.wall_seconds > 0
 

@@ -161,11 +161,13 @@ class Calibration(NamedTuple):
 def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
               learning_rate: float = 0.15, max_iter: int = 200, fd_step: Optional[float] = None,
               ad_patience: int = 2, bracket: Optional[tuple] = None,
-              bisect_iter: int = 12, progress: Optional[Callable] = None) -> Calibration:
+              bisect_iter: int = 12, stop: float = 0.25,
+              progress: Optional[Callable] = None) -> Calibration:
     """Adam on ``log(parameter)`` until the observable is within ``tolerance`` (relative).
 
-    Stops once the relative error is below ``tolerance / 4``; ``converged``
-    says whether the final error is below ``tolerance``.
+    Stops once the relative error is below ``stop * tolerance`` (use ``stop =
+    1`` for noisy observables); ``converged`` says whether the final error is
+    below ``tolerance``.
 
     Args:
         fd_step: for chaotic experiments: each step also takes a central finite
@@ -193,7 +195,7 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
             hist[k].append(v)
         if progress is not None:
             progress(it, value, ev.observable, loss)
-        if abs(ev.observable - target) <= 0.25 * tolerance * abs(target) and ev.valid:
+        if abs(ev.observable - target) <= stop * tolerance * abs(target) and ev.valid:
             break
         if fd_step:
             if not math.isfinite(grad) or np.sign(fd) != np.sign(grad):

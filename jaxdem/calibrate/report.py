@@ -82,17 +82,16 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxdem calibrate",
                 description="Fit a contact parameter by gradients through the simulation.")
     sub = p.add_subparsers(dest="experiment", required=True, parser_class=_Parser)
-    common = dict(lr=("--lr", float, 0.15, "Adam learning rate on log(parameter)"),
-                  iters=("--max-iter", int, 200, "optimiser iterations at most"))
-
-    def add(name, help_, target, initial, tol):
+    def add(name, help_, target, initial, tol, max_iter=200):
         q = sub.add_parser(name, help=help_)
         q.add_argument("--target", type=float, default=target[0], help=target[1])
         q.add_argument("--initial", type=float, default=initial[0], help=initial[1])
         q.add_argument("--tolerance", type=float, default=tol, help="relative tolerance")
         q.add_argument("--out", required=True, help="output directory")
-        for flag, typ, default, text in common.values():
-            q.add_argument(flag, type=typ, default=default, help=f"{text} (default {default})")
+        q.add_argument("--lr", type=float, default=0.15,
+                       help="Adam learning rate on log(parameter) (default 0.15)")
+        q.add_argument("--max-iter", type=int, default=max_iter,
+                       help=f"optimiser iterations at most (default {max_iter})")
         return q
 
     add("restitution", "gamma_n giving a target restitution coefficient (head-on rods)",
@@ -105,7 +104,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="mu whose distance is the target when --target is not given")
     q = add("packing", "Bo_g (or mu) giving a target volume fraction of a settled loose packing",
             (None, "volume fraction proxy phi_cm (default: the one at --reference)"),
-            (None, "initial parameter value (default: reference x 3)"), 0.005)
+            (None, "initial parameter value (default: reference x 3)"), 0.005, max_iter=30)
     q.add_argument("--parameter", choices=("bond", "mu"), default="bond",
                    help="fit Bo_g (default) or mu")
     q.add_argument("--reference", type=float, default=None,
@@ -150,6 +149,7 @@ def run(args) -> Calibration:
     """Run one experiment from parsed arguments and write its report."""
     extra = {"command": "jaxdem calibrate " + " ".join(args.argv)}
     bracket = fd_step = None
+    stop = 0.25
     if args.experiment == "restitution":
         exp = restitution_experiment()
         target, initial = args.target, args.initial or exp.value()
@@ -166,7 +166,8 @@ def run(args) -> Calibration:
         reference = args.reference or (20.0 if bond else 0.5)
         target = args.target or evaluate(exp, reference).observable
         initial = args.initial or 3.0 * reference
-        bracket, fd_step = (reference / 10.0, reference * 10.0), 0.1
+        # chaotic: smoothed finite-difference fallback, bisection, stop at the tolerance
+        bracket, fd_step, stop = (reference / 10.0, reference * 10.0), 0.1, 1.0
         extra["reference"] = reference
         if args.study:
             extra["study"] = horizon_study(exp, reference, out=args.out)
@@ -177,7 +178,7 @@ def run(args) -> Calibration:
         sys.stderr.flush()
 
     result = calibrate(exp, target, initial, args.tolerance, args.lr, args.max_iter,
-                       fd_step=fd_step, bracket=bracket, progress=progress)
+                       fd_step=fd_step, bracket=bracket, stop=stop, progress=progress)
     sys.stderr.write("\n")
     write_report(result, exp, args.out, extra)
     return result
