@@ -1,23 +1,30 @@
-"""Batch efficiency: a sweep grid as one vmapped batch against its scenes one by one.
+"""Batch efficiency: a sweep grid as batches against its scenes one by one.
 
-    python benchmarks/sweep_batch.py [--sweep sweeps/quick.toml] [--steps 2000]
+    python benchmarks/sweep_batch.py --full [--sweep sweeps/quick.toml]
+    python benchmarks/sweep_batch.py [--steps 2000]        # fixed horizon, a minute
 
-Same process, same horizon (``--steps`` steps of every scene, feeding included;
-a fixed horizon, not whole depositions, so both sides do the same work):
+Same process, one after another:
 
-- batch: the grid as one batch (the grid's static model, one compiled chunk);
-- one by one: every scene through ``prepare_deposition`` (its own static model,
-  as ``jaxdem deposit`` runs it), one after another.
+- ``grid``: the grid as one batch (``batching = "grid"``: the grid's static
+  model, capacities of the largest point, one compiled program);
+- ``shape``: ``batching = "shape"`` (points of equal shapes batched together,
+  each batch in its own points' shapes; the CPU default);
+- one by one: every scene through ``prepare_deposition`` (its own static
+  model, as ``jaxdem deposit`` runs it), one after another.
 
-Compile time (first chunk) and run time (the rest) are reported separately.
-Work is counted in slot-steps (grain slots x steps, masked slots included).
+``--full`` runs whole depositions (feed, settle, relax) through
+``run_sweep``, so a batch runs until its slowest point is done. Without it
+every side runs the same ``--steps`` steps of every scene. Wall times of the
+integration and of compilation are reported apart, and their sum.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -26,7 +33,7 @@ import numpy as np  # noqa: E402
 
 from jaxdem.model import prepare_deposition  # noqa: E402
 from jaxdem.runner import Runner  # noqa: E402
-from jaxdem.sweep import batch_simulation, grid_model, load_sweep  # noqa: E402
+from jaxdem.sweep import batch_simulation, grid_model, load_sweep, run_sweep  # noqa: E402
 
 
 def timed(runner: Runner, steps: int, chunk: int):
@@ -42,43 +49,80 @@ def timed(runner: Runner, steps: int, chunk: int):
     return first, time.perf_counter() - t0
 
 
+def horizon(sweep, steps: int, chunk: int, alone: bool):
+    model = grid_model(sweep.scenes)
+    sim = batch_simulation(sweep.scenes, model)
+    batch = Runner(sim.model, sim.params, sim.state)
+    b_first, b_run = timed(batch, steps, chunk)
+    print(f"grid batch of {sweep.n_points}: first chunk (compile) {b_first:.1f} s, "
+          f"{steps - chunk} steps in {b_run:.2f} s; list rebuilds "
+          f"{int(np.max(np.asarray(batch.state.contacts.rebuilds)))} in {steps} steps",
+          flush=True)
+    if not alone:
+        return
+    a_first = a_run = 0.0
+    for s in sweep.scenes:
+        r = Runner.from_simulation(prepare_deposition(s))
+        f, t = timed(r, steps, chunk)
+        a_first, a_run = a_first + f, a_run + t
+        print(f"  alone d={s.aspect_ratio:g} Bo={s.bond_number:g}: first chunk {f:.1f} s, "
+              f"run {t:.2f} s, rebuilds {int(np.asarray(r.state.contacts.rebuilds)[0])}",
+              flush=True)
+    print(f"one by one: first chunks (compile) {a_first:.1f} s, run {a_run:.2f} s")
+    print(f"ratio one-by-one / batch: run {a_run / b_run:.2f}x, "
+          f"total {(a_first + a_run) / (b_first + b_run):.2f}x")
+
+
+def full(sweep, modes):
+    rows = {}
+    tmp = tempfile.mkdtemp(prefix="jaxdem-sweep-batch-")
+    for mode in modes:
+        t0 = time.perf_counter()
+        if mode == "one-by-one":
+            run_s = 0.0
+            steps = []
+            for s in sweep.scenes:
+                r = Runner.from_simulation(prepare_deposition(s), chunk_steps=sweep.chunk_steps)
+                r.run_deposition()
+                run_s += r.wall_seconds
+                steps.append(int(r.steps[0]))
+                print(f"  one-by-one d={s.aspect_ratio:g} Bo={s.bond_number:g}: "
+                      f"{steps[-1]} steps, {r.wall_seconds:.1f} s", flush=True)
+            batches = sweep.n_points
+        else:
+            one = mode == "grid"
+            res = run_sweep(sweep, os.path.join(tmp, f"{mode}.h5"), progress=False,
+                            batching=mode, max_batch=sweep.n_points if one else 0)
+            run_s, steps = res.wall_seconds, [int(x) for x in res.data["steps"]]
+            batches = len(res.layout.batches)
+        total = time.perf_counter() - t0
+        rows[mode] = dict(integrate_s=run_s, total_s=total, batches=batches,
+                          steps_max=max(steps), steps_sum=sum(steps))
+        print(f"{mode}: {batches} batch(es), integrating {run_s:.1f} s, process wall "
+              f"{total:.1f} s (compilation and measurement included)", flush=True)
+    print(json.dumps(rows))
+    if "one-by-one" in rows:
+        base = rows["one-by-one"]["total_s"]
+        for mode, r in rows.items():
+            print(f"| {mode} | {r['batches']} | {r['integrate_s']:.0f} | {r['total_s']:.0f} | "
+                  f"{base / r['total_s']:.2f} |")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sweep", default="sweeps/quick.toml")
+    p.add_argument("--full", action="store_true", help="whole depositions")
+    p.add_argument("--modes", default="one-by-one,shape,grid",
+                   help="with --full: comma-separated subset of one-by-one, shape, grid")
     p.add_argument("--steps", type=int, default=2000, help="horizon per scene")
     p.add_argument("--chunk", type=int, default=500, help="steps per compiled chunk")
     p.add_argument("--skip-alone", action="store_true")
     args = p.parse_args(argv)
     sweep = load_sweep(args.sweep)
-    model = grid_model(sweep.scenes)
-    n_pts = sweep.n_points
-
-    sim = batch_simulation(sweep.scenes, model)
-    batch = Runner(sim.model, sim.params, sim.state)
-    b_first, b_run = timed(batch, args.steps, args.chunk)
-    run_steps = args.steps - args.chunk
-    slots = n_pts * model.n_slots * run_steps
-    print(f"batch of {n_pts}: first chunk (compile) {b_first:.1f} s, {run_steps} steps in "
-          f"{b_run:.2f} s = {slots / b_run:,.0f} slot-steps/s; list rebuilds "
-          f"{int(np.max(np.asarray(batch.state.contacts.rebuilds)))} in {args.steps} steps",
-          flush=True)
-    if args.skip_alone:
-        return
-    a_first = a_run = 0.0
-    a_slots = 0
-    for s in sweep.scenes:
-        r = Runner.from_simulation(prepare_deposition(s))
-        f, t = timed(r, args.steps, args.chunk)
-        a_first += f
-        a_run += t
-        a_slots += r.model.n_slots * run_steps
-        print(f"  alone d={s.aspect_ratio:g} Bo={s.bond_number:g}: first chunk {f:.1f} s, "
-              f"run {t:.2f} s, rebuilds {int(np.asarray(r.state.contacts.rebuilds)[0])}",
-              flush=True)
-    print(f"one by one: first chunks (compile) {a_first:.1f} s, run {a_run:.2f} s = "
-          f"{a_slots / a_run:,.0f} slot-steps/s")
-    print(f"ratio one-by-one / batch: run {a_run / b_run:.2f}x, "
-          f"total {(a_first + a_run) / (b_first + b_run):.2f}x")
+    if args.full:
+        full(sweep, args.modes.split(","))
+    else:
+        horizon(sweep, args.steps, args.chunk, not args.skip_alone)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,13 @@ rows; :func:`to_host` gathers results back (``process_allgather``) and only
 process 0 writes files. (Not yet run across hosts: the runner's end-of-chunk
 flag reads, ``np.asarray`` of batch-sharded arrays, need replicated values there.)
 
-Every batch of a grid has the grid's static model (:func:`grid_model`) and the
-same size ``B`` (:func:`choose_layout`), so the grid compiles one chunk program.
+What a batch holds (:class:`Layout`, :func:`choose_layout`): with
+``batching = "grid"`` every batch has the grid's static model
+(:func:`grid_model`, every capacity the largest over the points), so the grid
+compiles one chunk program; with ``"shape"`` points of equal shapes are batched
+together, each batch with its own points' model, so no point pays for another's
+larger box or grain count. ``"auto"`` picks "shape" on CPU and "grid" on
+accelerators (:func:`resolve_batching`).
 Batch size: :func:`fit_batch` takes the compiled chunk's
 ``memory_analysis()`` (arguments + outputs + temporaries, per device) divided
 by the scenes each device holds, and the memory available per device (the
@@ -200,42 +205,112 @@ def placed_batch(scenes, points, size: int, model, sharding):
                         state=put_batch(sim.state, sharding))
 
 
+BATCHING = ("auto", "grid", "shape")
+
+
+def resolve_batching(batching: str) -> str:
+    """``"auto"`` is ``"shape"`` on CPU devices and ``"grid"`` on accelerators.
+
+    A CPU's cost per step is proportional to the slots it integrates, so a
+    small point padded to the largest point's shapes pays for the padding (a
+    d = 2 point of the quick grid in the d = 10 point's shapes ran 2.5x
+    slower); an accelerator integrates a wide batch in about the time of a
+    narrow one, so one program for the whole grid is what fills it.
+    """
+    if batching not in BATCHING:
+        raise ValueError(f"batching: one of {BATCHING}, got {batching!r}")
+    if batching != "auto":
+        return batching
+    return "shape" if jax.default_backend() == "cpu" else "grid"
+
+
+def own_shapes(scene) -> tuple:
+    """What sets the cost of ``scene``'s step: grain slots, neighbour capacity K
+    and cell capacity of its own static model. (Its cell grid is left out: the
+    grid's height follows the expected pile height, which differs with Bo_g at
+    equal shapes; a group takes its tallest.)"""
+    from . import model as engine
+
+    m = engine._deposition_parts(scene)[0]
+    return (m.n_slots, m.capacity, m.cell_capacity)
+
+
+def shape_groups(scenes) -> list:
+    """Point indices grouped by equal :func:`own_shapes`, in order of first appearance."""
+    groups: dict = {}
+    for i, scene in enumerate(scenes):
+        groups.setdefault(own_shapes(scene), []).append(i)
+    return list(groups.values())
+
+
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """How a grid of ``P`` points is cut into batches."""
+    """How a grid of ``P`` points is cut into batches.
 
-    batch_size: int  # B, a multiple of the device count; every batch is padded to it
-    batches: tuple  # tuple of tuples of point indices (unpadded), grid order
+    ``batching == "grid"``: every batch has the grid's static model
+    (:func:`grid_model`), so the whole grid runs one compiled program;
+    ``"shape"``: batches hold points of equal shapes (:func:`shape_groups`) and
+    each has the static model of its own points (one program per group).
+    """
+
+    batches: tuple  # tuple of tuples of point indices (unpadded)
+    sizes: tuple  # padded size of each batch, a multiple of the device count
+    batching: str = "grid"
     per_point_bytes: float = 0.0  # measured footprint per point on one device (0: not measured)
     available_bytes: int = 0  # per device, when measured
+
+    @property
+    def batch_size(self) -> int:
+        return max(self.sizes)
+
+    def model(self, scenes, k: int, grid):
+        """Static model of batch ``k``: ``grid`` (the grid's) or its own points'."""
+        if self.batching == "grid":
+            return grid
+        return grid_model([scenes[i] for i in self.batches[k]])
 
 
 def split(n_points: int, size: int) -> tuple:
     return tuple(tuple(range(i, min(i + size, n_points))) for i in range(0, n_points, size))
 
 
-def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
-                  memory_fraction: float = 0.5) -> Layout:
-    """Batch size: ``max_batch`` points per device if given, else the largest that fits.
+def cut(groups, cap: int, devices: int):
+    """Batches of at most ``cap`` points inside each group, each padded to a
+    multiple of ``devices``: (batches, sizes)."""
+    batches, sizes = [], []
+    for group in groups:
+        size = min(padded_size(len(group), devices), cap)
+        for part in split(len(group), size):
+            batches.append(tuple(group[i] for i in part))
+            sizes.append(size)
+    return tuple(batches), tuple(sizes)
 
-    The footprint is measured, not guessed: the chunk is compiled for the first
-    batch at the largest candidate size (the whole grid) and its
-    ``memory_analysis()`` divided by the points each device holds; when that
-    batch fits, the compiled program is the one the run uses (jit cache).
+
+def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
+                  memory_fraction: float = 0.5, batching: str = "auto") -> Layout:
+    """Batches: ``max_batch`` points per device if given, else the most that fit.
+
+    ``batching`` (:func:`resolve_batching`) decides what a batch may hold. The
+    footprint is measured, not guessed: the chunk is compiled for the largest
+    group's batch at its full size and its ``memory_analysis()`` divided by
+    the points each device holds; when that batch fits, the compiled program
+    is the one the run uses (jit cache).
     """
     from .runner import chunk_fn
 
+    batching = resolve_batching(batching)
     devices = n_devices(sharding)
-    n_points = len(scenes)
-    full = padded_size(n_points, devices)
+    groups = [list(range(len(scenes)))] if batching == "grid" else shape_groups(scenes)
     if max_batch:
-        size = min(full, max_batch * devices)
-        return Layout(size, split(n_points, size))
+        return Layout(*cut(groups, max_batch * devices, devices), batching)
     available = available_bytes()
-    sim = placed_batch(scenes, list(range(min(full, n_points))), full, model, sharding)
-    compiled = chunk_fn(model, chunk_steps).lower(sim.params, sim.state).compile()
+    largest = max(groups, key=len)
+    full = padded_size(len(largest), devices)
+    group_model = model if batching == "grid" else grid_model([scenes[i] for i in largest])
+    sim = placed_batch(scenes, largest, full, group_model, sharding)
+    compiled = chunk_fn(group_model, chunk_steps).lower(sim.params, sim.state).compile()
     total = compiled_bytes(compiled)
     per_device = full // devices
     per_point = (total / per_device) if total else 3.0 * tree_bytes((sim.params, sim.state)) / full
-    size = min(full, fit_batch(per_point, available, memory_fraction, devices, n_points))
-    return Layout(size, split(n_points, size), per_point, available)
+    cap = fit_batch(per_point, available, memory_fraction, devices, len(largest))
+    return Layout(*cut(groups, cap, devices), batching, per_point, available)

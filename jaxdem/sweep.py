@@ -14,12 +14,14 @@ A sweep file (TOML) has three tables::
     max_batch = 0
 
 Data flow: ``load_sweep -> [batch: prepare -> shard -> Runner.run_deposition ->
-measure -> parts file]* -> io.write_result``. Every batch has the same static
-model (capacities sized for the largest point of the whole grid) and the same
-size ``B`` (the last batch padded with copies of a point, as is the padding to a
-multiple of the device count), so the whole grid compiles one chunk program.
-Box width, grain shape, masses, force constants, cohesion, time step and feed
-are per-point data; a point that has finished waits, frozen, for the others.
+measure -> parts file]* -> io.write_result``. What a batch holds is the
+``batching`` option (:mod:`jaxdem.sharding`): "grid" gives every batch the
+grid's static model (capacities sized for the largest point), so the whole grid
+compiles one chunk program; "shape" batches points of equal shapes with their
+own model; "auto" is "shape" on CPU and "grid" on accelerators. A batch is padded
+with copies of its last point (to its size and to a multiple of the device
+count). Box width, grain shape, masses, force constants, cohesion, time step and
+feed are per-point data; a point that has finished waits, frozen, for the others.
 
 Files next to ``OUT``: ``OUT.parts.npz`` (the finished batches' results and
 the batch layout, rewritten atomically after each batch) and ``OUT.ckpt`` (the
@@ -52,6 +54,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
+from .model import PARK
 from .scene import ConfigError, Scene, coerce_fields
 from .sharding import Layout, batch_simulation, grid_model  # noqa: F401 (re-exported)
 
@@ -72,6 +75,9 @@ class SweepOptions:
     max_batch: most grid points per device in one batch (a batch holds
         ``max_batch x n_devices``); 0 chooses it from the measured per-point
         memory footprint and the memory available per device.
+    batching: "auto", "grid" (one static model, one compiled program for the
+        whole grid) or "shape" (points of equal shapes batched together with
+        their own model); see :func:`jaxdem.sharding.resolve_batching`.
     chunk_steps: steps per compiled chunk; 0 takes the scenes' ``chunk_steps``.
     checkpoint_seconds: wall time between checkpoints [s]; < 0 takes the scenes'.
     memory_fraction: share of the available memory a batch may use.
@@ -84,8 +90,13 @@ class SweepOptions:
     checkpoint_seconds: float = -1.0
     memory_fraction: float = 0.5
     max_steps: int = 0
+    batching: str = "auto"
 
     def __post_init__(self):
+        from .sharding import BATCHING
+
+        if self.batching not in BATCHING:
+            raise ConfigError(f"batching: one of {', '.join(BATCHING)}, got {self.batching!r}")
         for name in ("max_batch", "chunk_steps", "max_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -262,7 +273,8 @@ def parts_path(out: str) -> str:
 
 def _batch_config(sweep: Sweep, layout: Layout, k: int) -> str:
     return (sweep.text + f"\n# jaxdem sweep batch {k + 1}/{len(layout.batches)}, "
-            f"size {layout.batch_size}, points {list(layout.batches[k])}\n")
+            f"size {layout.sizes[k]}, {layout.batching} model, "
+            f"points {list(layout.batches[k])}\n")
 
 
 def read_parts(path: str, sweep: Sweep):
@@ -310,7 +322,7 @@ def _host_results(runner, n_real: int, measurements: dict) -> dict:
 
 
 def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool = True, *,
-              max_batch: int = 0, on_chunk: Optional[Callable] = None,
+              max_batch: int = 0, batching: str = "", on_chunk: Optional[Callable] = None,
               stream=sys.stderr) -> SweepResult:
     """Run every point of ``sweep`` and write ``out_path`` (SPEC 5 layout, batch axis).
 
@@ -321,6 +333,7 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
         resume: continue from those files (same sweep text), bit for bit.
         progress: a one-line progress display over the whole grid on ``stream``.
         max_batch: overrides ``[sweep] max_batch`` (0: keep it).
+        batching: overrides ``[sweep] batching`` ("": keep it).
         on_chunk: ``callable(runner, batch_index)`` after every chunk (tests, tools).
     Raises:
         ConfigError (bad resume), SweepError (a point blew up), KeyboardInterrupt
@@ -341,18 +354,21 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
     model = sh.grid_model(sweep.scenes)
     if resume:
         meta, arrays = read_parts(ppath, sweep)
-        layout = sh.Layout(meta["batch_size"], tuple(tuple(b) for b in meta["batches"]),
-                        meta.get("per_point_bytes", 0.0), meta.get("available_bytes", 0))
-        if layout.batch_size % devices:
-            raise ConfigError(f"resume: batches of {layout.batch_size} do not split over "
+        layout = sh.Layout(tuple(tuple(b) for b in meta["batches"]), tuple(meta["sizes"]),
+                           meta["batching"], meta.get("per_point_bytes", 0.0),
+                           meta.get("available_bytes", 0))
+        if any(size % devices for size in layout.sizes):
+            raise ConfigError(f"resume: batches of {list(layout.sizes)} do not split over "
                               f"{devices} devices; resume on the same device count")
         model = model.with_capacity(*meta["capacity"])
     else:
         layout = sh.choose_layout(sweep.scenes, model, sweep.chunk_steps, sharding,
                                   max_batch or sweep.options.max_batch,
-                                  sweep.options.memory_fraction)
+                                  sweep.options.memory_fraction,
+                                  batching or sweep.options.batching)
         meta = {"format": PARTS_FORMAT, "sweep_hash": sweep_hash(sweep),
-                "batch_size": layout.batch_size, "batches": [list(b) for b in layout.batches],
+                "batching": layout.batching, "sizes": list(layout.sizes),
+                "batches": [list(b) for b in layout.batches],
                 "per_point_bytes": layout.per_point_bytes,
                 "available_bytes": layout.available_bytes, "done": [], "wall_seconds": 0.0,
                 "slot_steps": 0, "capacity": [model.capacity, model.cell_capacity]}
@@ -389,8 +405,8 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             runner.params = sh.put_batch(runner.params, sharding)
             runner.state = sh.put_batch(runner.state, sharding)
         else:
-            sim = sh.placed_batch(sweep.scenes, list(points), layout.batch_size, model,
-                                  sharding)
+            sim = sh.placed_batch(sweep.scenes, list(points), layout.sizes[k],
+                                  layout.model(sweep.scenes, k, model), sharding)
             runner = Runner(sim.model, sim.params, sim.state, **options)
         try:
             runner.run_deposition(max_steps=sweep.options.max_steps or None)
@@ -404,7 +420,7 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             if bar is not None:
                 bar.close()
             b = int(np.argmax(np.asarray(sh.to_host(runner.state.error)) != 0))
-            point = int(sh.pad_indices(points, layout.batch_size)[b])
+            point = int(sh.pad_indices(points, layout.sizes[k])[b])
             what = str(exc).removeprefix(f"scene {b}, ")
             raise SweepError(f"grid point {point} ({sweep.label(point)}): {what}") from None
         if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
@@ -415,10 +431,11 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
         arrays.update({f"b{k}/{name}": v for name, v in part.items()})
         meta["done"].append(k)
         meta["wall_seconds"] += runner.wall_seconds
-        meta["slot_steps"] += int(layout.batch_size * runner.model.n_slots
+        meta["slot_steps"] += int(layout.sizes[k] * runner.model.n_slots
                                   * int(np.max(part["steps"])))
-        meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
-        model = model.with_capacity(*meta["capacity"])  # later batches start there
+        if layout.batching == "grid":  # later batches start at the capacity grown to
+            meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
+            model = model.with_capacity(*meta["capacity"])
         if sh.is_writer():
             _write_parts(ppath, meta, arrays)
             checkpoint.maybe_remove(cpath)
@@ -446,14 +463,36 @@ class _Boundary:
 
 
 def _assemble(arrays: dict, layout: Layout) -> dict:
+    """One row per grid point, in grid order, from the batches' rows."""
     import numpy as np
 
     names = sorted({k.split("/", 1)[1] for k in arrays})
+    order = np.argsort(np.concatenate([np.asarray(b, int) for b in layout.batches]))
     data = {}
     for name in names:
         parts = [arrays[f"b{k}/{name}"] for k in range(len(layout.batches))]
-        data[name] = parts[0] if name.endswith(("_depth", "_bins")) else np.concatenate(parts)
+        if name.endswith(("_depth", "_bins")):
+            data[name] = parts[0]
+        else:
+            data[name] = _padded_concatenate(parts, PARK if name == "state/position" else 0)[order]
     return data
+
+
+def _padded_concatenate(parts: list, fill):
+    """Concatenate along axis 0; trailing axes that differ between batches (the
+    grain slots of "shape" batches) are padded with empty slots: ``fill``
+    (positions parked, other fields 0, ``active`` False)."""
+    import numpy as np
+
+    shape = np.max([p.shape[1:] for p in parts], axis=0) if parts[0].ndim > 1 else ()
+    out = []
+    for p in parts:
+        if p.shape[1:] != tuple(shape):
+            q = np.full((p.shape[0],) + tuple(shape), fill, p.dtype)
+            q[tuple(slice(0, n) for n in p.shape)] = p
+            p = q
+        out.append(p)
+    return np.concatenate(out)
 
 
 def _write(path: str, sweep: Sweep, data: dict, wall_seconds: float):
@@ -490,9 +529,9 @@ class _Progress:
         fed = int(inserted.sum()) + sum(self.grains[i] for i in before)
         done = int(done_now.sum()) + len(before)
         steps = int(np.max(np.asarray(s.step)))
-        if self.first is None:
-            self.first = (time.perf_counter(), steps)
-        rate = (steps - self.first[1]) / max(time.perf_counter() - self.first[0], 1e-9)
+        if self.first is None or self.first[0] != k:  # steps count from each batch's start
+            self.first = (k, time.perf_counter(), steps)
+        rate = (steps - self.first[2]) / max(time.perf_counter() - self.first[1], 1e-9)
         frac = fed / max(self.total, 1)
         bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
         self.stream.write(
@@ -520,6 +559,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-batch", type=int, default=0, metavar="B",
                    help="most points per device in one batch (default: from the measured "
                         "memory footprint)")
+    p.add_argument("--batching", choices=("auto", "grid", "shape"), default="",
+                   help="what a batch holds: one static model for the whole grid (grid), "
+                        "points of equal shapes with their own model (shape); default: "
+                        "[sweep] batching, auto = shape on CPU, grid on accelerators")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (one process per host)")
@@ -588,7 +631,7 @@ def main(argv=None) -> int:
         previous = None
     try:
         result = run_sweep(sweep, args.out, resume=args.resume, progress=not args.no_progress,
-                           max_batch=args.max_batch)
+                           max_batch=args.max_batch, batching=args.batching)
     except KeyboardInterrupt:
         print(f"jaxdem sweep: interrupted; continue with --resume ({parts_path(args.out)})",
               file=sys.stderr)
@@ -627,8 +670,10 @@ def summary(sweep: Sweep, result: SweepResult) -> str:
     memory = (f" (measured {lay.per_point_bytes / 2**20:.1f} MiB per point, "
               f"{lay.available_bytes / 2**30:.1f} GiB available per device)"
               if lay.per_point_bytes else "")
+    sizes = sorted(set(lay.sizes))
     lines.append(f"{sweep.n_points} points in {len(lay.batches)} batch(es) of "
-                 f"{lay.batch_size} on {result.n_devices} device(s){memory}; "
+                 f"{'/'.join(map(str, sizes))} ({lay.batching} model) on "
+                 f"{result.n_devices} device(s){memory}; "
                  f"{wall:.1f} s integrating, {rate:,.0f} rod-steps/s (slots, padding included); "
                  f"wrote {result.path}")
     return "\n".join(lines)

@@ -116,6 +116,7 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
     assert data["attrs"]["config"] == tiny.text
     assert np.all(np.isfinite(data["measure/order"]))
     assert np.all(np.isfinite(data["measure/coordination"]))
+    assert result.layout.batching == "grid"
     model = grid_model(tiny.scenes)
     for i, scene in enumerate(tiny.scenes):
         k, j = divmod(i, result.layout.batch_size)
@@ -227,6 +228,43 @@ def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
     assert resumed.wall_seconds > 0
 
 
+def test_shape_batches_run_each_group_in_its_own_shapes(tiny, tmp_path):
+    """batching = "shape": points of equal shapes share a batch and a static model
+    sized for them alone, and the rows come back in grid order. The grid is
+    tiny.toml with its axes swapped (d fastest), so a group's points are not
+    neighbours in the grid: rows (Bo, d) = (0, 2), (0, 3), (1e3, 2), (1e3, 3)."""
+    text = tiny.text.replace('batching = "grid"', 'batching = "shape"').replace(
+        "aspect_ratio = [2, 3]\nbond_number = [0, 1e3]",
+        "bond_number = [0, 1e3]\naspect_ratio = [2, 3]")
+    sweep = parse_sweep(text)
+    assert [(s.bond_number, s.aspect_ratio) for s in sweep.scenes] == [
+        (0.0, 2.0), (0.0, 3.0), (1e3, 2.0), (1e3, 3.0)]
+    out = str(tmp_path / "shape.h5")
+    result = run_sweep(sweep, out, progress=False)
+    data = io.read_result(out)
+    assert result.layout.batching == "shape"
+    assert result.layout.batches == ((0, 2), (1, 3)) and result.layout.sizes == (2, 2)
+    assert data["aspect"].tolist() == [2.0, 3.0, 2.0, 3.0]
+    grid = grid_model(sweep.scenes)
+    for k, points in enumerate(result.layout.batches):
+        model = result.layout.model(sweep.scenes, k, grid)
+        own = prepare_deposition(sweep.scenes[points[0]]).model
+        assert (model.n_slots, model.capacity, model.cell_capacity) == (
+            own.n_slots, own.capacity, own.cell_capacity)
+        assert model.cohesion  # the union over the batch: Bo_g = 1e3 is in it
+        sim = batch_simulation([sweep.scenes[i] for i in points], model)
+        runner = Runner(sim.model, sim.params, sim.state, chunk_steps=sweep.chunk_steps)
+        runner.run_deposition()
+        for j, i in enumerate(points):
+            act = data["state/active"][i]
+            assert np.array_equal(np.asarray(runner.state.grains.active[j]), act), (k, i)
+            assert np.array_equal(np.asarray(runner.state.grains.position[j])[act],
+                                  data["state/position"][i][act]), (k, i)
+            assert int(runner.steps[j]) == int(data["steps"][i])
+    # the d = 2 points' cells hold fewer grains than the grid model's
+    assert result.layout.model(sweep.scenes, 0, grid).cell_capacity < grid.cell_capacity
+
+
 BAD = [
     ("[scene]\nn_grain = 3\n[grid]\naspect_ratio = [2]\n", "n_grain"),
     ("[grid]\naspect_ratio = [2]\nbond_numbr = [0]\n", "bond_numbr"),
@@ -243,6 +281,7 @@ BAD = [
     ("[grid]\naspect_ratio = [2, 2]\n", "grid.aspect_ratio"),
     ("[grid]\naspect_ratio = [2]\ndtype = [\"float32\", \"float64\"]\n", "grid.dtype"),
     ("[grid]\naspect_ratio = [2]\n[sweep]\nmax_batch = -1\n", "max_batch"),
+    ("[grid]\naspect_ratio = [2]\n[sweep]\nbatching = \"fast\"\n", "batching"),
     ("[scene]\naspect_ratio = 3\n[grid]\naspect_ratio = [2]\n", "grid.aspect_ratio"),
 ]
 
