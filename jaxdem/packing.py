@@ -23,8 +23,9 @@ Regions (all lengths in widths ``[w]``, ``L`` the largest grain length
 
 The free surface is read column by column: the box width is cut into
 ``n_columns`` columns, each column's top is the highest grain top among grains
-whose centre lies in it, and ``y_surface`` is the lowest top of a non-empty
-column (``surface_mean`` their mean, the reference for depths).
+whose horizontal extent reaches into it, and ``y_surface`` is the lowest top
+of a non-empty column inside the bulk's ``x`` range (``surface_mean`` their
+mean, the reference for depths).
 
 All functions act on one scene (no batch axis), are jittable and vmappable;
 ``n_*`` arguments are static.
@@ -89,23 +90,40 @@ def grain_tops(grains: Grains):
 def column_tops(grains: Grains, box_width, n_columns: int = 20):
     """Top of the packing in ``n_columns`` columns of the box.
 
+    A grain counts in every column its horizontal extent ``x +- (a |cos| + R)``
+    overlaps: a column narrower than a grain then cannot read the top of a
+    grain lying deep under a rod that bridges it.
+
     Returns:
         ``(tops, filled)``: (n_columns,) highest grain top [w] among the grains
-        whose centre lies in the column, and whether the column holds any grain.
+        reaching into the column, and whether the column holds any grain.
     """
     x = grains.position[:, 0]
-    col = jnp.clip(jnp.floor(x / box_width * n_columns), 0, n_columns - 1).astype(jnp.int32)
-    top = jnp.where(grains.active, grain_tops(grains), -jnp.inf)
-    tops = jnp.full((n_columns,), -jnp.inf, top.dtype).at[col].max(top)
+    reach = grains.half_length * jnp.abs(jnp.cos(grains.angle)) + grains.radius
+    width = box_width / n_columns
+    lo = jnp.floor((x - reach) / width)
+    hi = jnp.floor((x + reach) / width)
+    c = jnp.arange(n_columns, dtype=x.dtype)
+    spans = (c[None, :] >= lo[:, None]) & (c[None, :] <= hi[:, None]) & grains.active[:, None]
+    top = grain_tops(grains)
+    tops = jnp.max(jnp.where(spans, top[:, None], -jnp.inf), axis=0)
     filled = jnp.isfinite(tops)
     return jnp.where(filled, tops, 0.0), filled
 
 
-def surface_height(grains: Grains, box_width, n_columns: int = 20):
-    """``(lowest, mean)`` top of the non-empty columns [w]: the free surface."""
+def surface_height(grains: Grains, box_width, n_columns: int = 20, margin=0.0):
+    """``(lowest, mean)`` top of the non-empty columns [w]: the free surface.
+
+    ``margin`` [w]: columns whose centre lies closer than this to a side wall
+    are left out (the bulk's side layers: a grain leaning on a wall leaves a
+    dip there that is not the bulk's surface).
+    """
     tops, filled = column_tops(grains, box_width, n_columns)
-    lowest = jnp.min(jnp.where(filled, tops, jnp.inf))
-    mean = jnp.sum(jnp.where(filled, tops, 0.0)) / jnp.maximum(jnp.sum(filled), 1)
+    centre = (jnp.arange(n_columns, dtype=tops.dtype) + 0.5) * (box_width / n_columns)
+    inner = (centre >= margin) & (centre <= box_width - margin)
+    use = filled & jnp.where(jnp.any(filled & inner), inner, True)
+    lowest = jnp.min(jnp.where(use, tops, jnp.inf))
+    mean = jnp.sum(jnp.where(use, tops, 0.0)) / jnp.maximum(jnp.sum(use), 1)
     any_filled = jnp.any(filled)
     return jnp.where(any_filled, lowest, 0.0), jnp.where(any_filled, mean, 0.0)
 
@@ -197,8 +215,8 @@ def packing(grains: Grains, box_width, n_bins: int = 20, n_along: int = 32,
     dtype = grains.position.dtype
     length = grain_length(grains)
     y_max = jnp.max(jnp.where(grains.active, grain_tops(grains), 0.0))
-    surface, surface_mean = surface_height(grains, box_width, n_columns)
     x0, x1 = side_layers * length, box_width - side_layers * length
+    surface, surface_mean = surface_height(grains, box_width, n_columns, x0)
     y0, y1 = bottom_layers * length, surface - top_layers * length
     region = jnp.stack([x0, x1, y0, y1]).astype(dtype)
     band_x = jnp.stack([x0, x1])

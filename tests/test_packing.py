@@ -142,6 +142,23 @@ def test_surface_and_exclusions():
     assert np.isnan(float(shallow.bulk))  # one layer: no bulk left after the exclusions
 
 
+def test_surface_under_a_bridging_rod_and_beside_a_wall():
+    """Columns (2 w) narrower than a rod (10 w): a horizontal rod bridging a hole
+    sets the top of every column it spans, not only its centre's; a low grain
+    beside a side wall (inside the excluded side layer) is not the surface."""
+    # a d = 10 rod (core 9 w, radius 0.5) lying at y = 10 over x in [10, 20];
+    # under it, at x = 12.5, a disk on the floor; a row of rods at y = 10 elsewhere
+    pos = [[15.0, 10.0], [12.5, 0.5], [25.0, 10.0], [35.0, 10.0], [6.0, 10.0],
+           [1.0, 0.5]]  # the last: a disk on the floor against the left wall
+    half = [4.5, 0.0, 4.5, 4.5, 3.5, 0.0]
+    grains = make_grains(pos, 0.0, half)
+    lowest, _ = surface_height(grains, jnp.float32(40.0), 20, margin=10.0)
+    assert float(lowest) == pytest.approx(10.5, rel=1e-6)
+    # without the margin the disk by the wall is the lowest column top
+    lowest, _ = surface_height(grains, jnp.float32(40.0), 20)
+    assert float(lowest) == pytest.approx(1.0, rel=1e-6)
+
+
 def test_samples_along_gives_tenth_of_a_width():
     assert samples_along(np.array([4.5, 4.5]), np.array([True, True])) >= 100  # d = 10
     assert samples_along(np.array([4.5, 0.5]), np.array([False, True])) == 32  # d = 2 -> 20 -> 32
