@@ -9,8 +9,15 @@ Same process, one after another:
   model, capacities of the largest point, one compiled program);
 - ``shape``: ``batching = "shape"`` (points of equal shapes batched together,
   each batch in its own points' shapes; the CPU default);
+- ``workers``: one point per batch in its own shapes, as many batches at once
+  as there are CPU cores, one per CPU device (``workers = 0``, the CPU default
+  of ``jaxdem sweep``);
 - one by one: every scene through ``prepare_deposition`` (its own static
   model, as ``jaxdem deposit`` runs it), one after another.
+
+The process asks for one CPU device per core before jax starts, so every mode
+runs in the same process; a single-device computation runs at the same speed
+with one or two CPU devices (0.92 against 0.96 ms per step of a d = 10 point).
 
 ``--full`` runs whole depositions (feed, settle, relax) through
 ``run_sweep``, so a batch runs until its slowest point is done. Without it
@@ -29,6 +36,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxdem.model import prepare_deposition  # noqa: E402
@@ -73,9 +81,10 @@ def horizon(sweep, steps: int, chunk: int, alone: bool):
           f"total {(a_first + a_run) / (b_first + b_run):.2f}x")
 
 
-def full(sweep, modes):
+def full(sweep, modes, keep=None):
     rows = {}
-    tmp = tempfile.mkdtemp(prefix="jaxdem-sweep-batch-")
+    tmp = keep or tempfile.mkdtemp(prefix="jaxdem-sweep-batch-")
+    os.makedirs(tmp, exist_ok=True)
     for mode in modes:
         t0 = time.perf_counter()
         if mode == "one-by-one":
@@ -92,7 +101,9 @@ def full(sweep, modes):
         else:
             one = mode == "grid"
             res = run_sweep(sweep, os.path.join(tmp, f"{mode}.h5"), progress=False,
-                            batching=mode, max_batch=sweep.n_points if one else 0)
+                            batching="shape" if mode == "workers" else mode,
+                            max_batch=sweep.n_points if one else 0,
+                            workers=0 if mode == "workers" else 1)
             run_s, steps = res.wall_seconds, [int(x) for x in res.data["steps"]]
             batches = len(res.layout.batches)
         total = time.perf_counter() - t0
@@ -112,15 +123,18 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sweep", default="sweeps/quick.toml")
     p.add_argument("--full", action="store_true", help="whole depositions")
-    p.add_argument("--modes", default="one-by-one,shape,grid",
-                   help="with --full: comma-separated subset of one-by-one, shape, grid")
+    p.add_argument("--modes", default="one-by-one,workers,shape,grid",
+                   help="with --full: comma-separated subset of one-by-one, workers, shape, grid")
     p.add_argument("--steps", type=int, default=2000, help="horizon per scene")
     p.add_argument("--chunk", type=int, default=500, help="steps per compiled chunk")
     p.add_argument("--skip-alone", action="store_true")
+    p.add_argument("--keep", default=None, metavar="DIR",
+                   help="with --full: write the sweeps' result files (MODE.h5) here")
     args = p.parse_args(argv)
     sweep = load_sweep(args.sweep)
+    jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, sweep.n_points))
     if args.full:
-        full(sweep, args.modes.split(","))
+        full(sweep, args.modes.split(","), args.keep)
     else:
         horizon(sweep, args.steps, args.chunk, not args.skip_alone)
 

@@ -224,6 +224,36 @@ def resolve_batching(batching: str) -> str:
     return "shape" if jax.default_backend() == "cpu" else "grid"
 
 
+def resolve_workers(workers: int, n_points: int) -> int:
+    """Batches integrated at once. 0 (auto): one per local device on the CPU
+    backend (a CPU device is a thread: two of them integrate two batches on two
+    cores, where one batch gains only ~1.3x from the second core), capped at the
+    point count; 1 on accelerators (one wide batch fills one)."""
+    from .scene import ConfigError
+
+    local = len(jax.local_devices())
+    if workers == 0:
+        return max(1, min(local, n_points)) if jax.default_backend() == "cpu" else 1
+    if workers > local:
+        raise ConfigError(f"workers: {workers} needs as many devices, {local} available "
+                          "(on CPU: jax.config.update('jax_num_cpu_devices', N) before "
+                          "jax starts)")
+    return workers
+
+
+def request_cpu_devices(count: int, n_points: int) -> None:
+    """Ask for ``min(count, n_points)`` CPU devices before jax's backends start
+    (the command line does, for ``workers``); a no-op once they run or where
+    ``XLA_FLAGS`` already sets a host device count."""
+    count = max(1, min(int(count), int(n_points)))
+    if count == 1 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except Exception:  # backends already initialised, or an older jax
+        pass
+
+
 def own_shapes(scene) -> tuple:
     """What sets the cost of ``scene``'s step: grain slots, neighbour capacity K
     and cell capacity of its own static model. (Its cell grid is left out: the

@@ -78,6 +78,11 @@ class SweepOptions:
     batching: "auto", "grid" (one static model, one compiled program for the
         whole grid) or "shape" (points of equal shapes batched together with
         their own model); see :func:`jaxdem.sharding.resolve_batching`.
+    workers: batches integrated at once, one per device, each on its own
+        (1: one batch at a time, sharded over every device); 0 picks one per
+        CPU device on the CPU backend, 1 elsewhere
+        (:func:`jaxdem.sharding.resolve_workers`). With several workers a
+        batch holds one point unless ``max_batch`` says otherwise.
     chunk_steps: steps per compiled chunk; 0 takes the scenes' ``chunk_steps``.
     checkpoint_seconds: wall time between checkpoints [s]; < 0 takes the scenes'.
     memory_fraction: share of the available memory a batch may use.
@@ -91,13 +96,14 @@ class SweepOptions:
     memory_fraction: float = 0.5
     max_steps: int = 0
     batching: str = "auto"
+    workers: int = 0
 
     def __post_init__(self):
         from .sharding import BATCHING
 
         if self.batching not in BATCHING:
             raise ConfigError(f"batching: one of {', '.join(BATCHING)}, got {self.batching!r}")
-        for name in ("max_batch", "chunk_steps", "max_steps"):
+        for name in ("max_batch", "chunk_steps", "max_steps", "workers"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.memory_fraction <= 1.0:
@@ -261,6 +267,7 @@ class SweepResult:
     n_devices: int
     slot_steps: int  # B x N_slots x steps summed over batches (work done, padding included)
     state: object = None  # the last batch's final state (device arrays, sharded)
+    workers: int = 1  # batches integrated at once
 
 
 class SweepError(RuntimeError):
@@ -322,38 +329,39 @@ def _host_results(runner, n_real: int, measurements: dict) -> dict:
 
 
 def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool = True, *,
-              max_batch: int = 0, batching: str = "", on_chunk: Optional[Callable] = None,
-              stream=sys.stderr) -> SweepResult:
+              max_batch: int = 0, batching: str = "", workers: int = -1,
+              on_chunk: Optional[Callable] = None, stream=sys.stderr) -> SweepResult:
     """Run every point of ``sweep`` and write ``out_path`` (SPEC 5 layout, batch axis).
 
     Args:
         sweep: from :func:`load_sweep`.
         out_path: result file (HDF5); ``out_path.parts.npz`` and ``out_path.ckpt``
-            hold the progress meanwhile.
+            (``out_path.ckpt.bK`` per batch with several workers) hold the
+            progress meanwhile.
         resume: continue from those files (same sweep text), bit for bit.
         progress: a one-line progress display over the whole grid on ``stream``.
         max_batch: overrides ``[sweep] max_batch`` (0: keep it).
         batching: overrides ``[sweep] batching`` ("": keep it).
+        workers: overrides ``[sweep] workers`` (-1: keep it).
         on_chunk: ``callable(runner, batch_index)`` after every chunk (tests, tools).
     Raises:
         ConfigError (bad resume), SweepError (a point blew up), KeyboardInterrupt
         (after saving a checkpoint at the last chunk boundary).
     """
     import jax
-    import numpy as np
 
     from . import checkpoint
     from . import sharding as sh
-    from .errors import SimulationError
-    from .measure import measure
-    from .runner import Runner
 
     ppath, cpath = parts_path(out_path), checkpoint.checkpoint_path(out_path)
-    sharding = sh.batch_sharding()
-    devices = sh.n_devices(sharding)
     model = sh.grid_model(sweep.scenes)
     if resume:
         meta, arrays = read_parts(ppath, sweep)
+        # a batch of a worker sweep runs on one device, any one: resume with the
+        # devices there are; a sharded batch needs the same device count
+        n_workers = int(meta["workers"])
+        sharding = sh.batch_sharding() if n_workers == 1 else None
+        devices = sh.n_devices(sharding)
         layout = sh.Layout(tuple(tuple(b) for b in meta["batches"]), tuple(meta["sizes"]),
                            meta["batching"], meta.get("per_point_bytes", 0.0),
                            meta.get("available_bytes", 0))
@@ -362,13 +370,16 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
                               f"{devices} devices; resume on the same device count")
         model = model.with_capacity(*meta["capacity"])
     else:
+        n_workers = sh.resolve_workers(workers if workers >= 0 else sweep.options.workers,
+                                       sweep.n_points)
+        sharding = sh.batch_sharding() if n_workers == 1 else None
         layout = sh.choose_layout(sweep.scenes, model, sweep.chunk_steps, sharding,
-                                  max_batch or sweep.options.max_batch,
+                                  max_batch or sweep.options.max_batch or int(n_workers > 1),
                                   sweep.options.memory_fraction,
                                   batching or sweep.options.batching)
         meta = {"format": PARTS_FORMAT, "sweep_hash": sweep_hash(sweep),
                 "batching": layout.batching, "sizes": list(layout.sizes),
-                "batches": [list(b) for b in layout.batches],
+                "batches": [list(b) for b in layout.batches], "workers": n_workers,
                 "per_point_bytes": layout.per_point_bytes,
                 "available_bytes": layout.available_bytes, "done": [], "wall_seconds": 0.0,
                 "slot_steps": 0, "capacity": [model.capacity, model.cell_capacity]}
@@ -376,20 +387,68 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
         if sh.is_writer():
             _write_parts(ppath, meta, arrays)
 
-    bar = _Progress(sweep, layout, stream) if progress and sh.is_writer() else None
-    runner = None
-    for k, points in enumerate(layout.batches):
-        if k in meta["done"]:
-            continue
+    run = _BatchRun(sweep, layout, meta, arrays, ppath, resume, on_chunk,
+                    _Progress(sweep, layout, stream) if progress and sh.is_writer() else None)
+    todo = [k for k in range(len(layout.batches)) if k not in meta["done"]]
+    try:
+        if n_workers == 1:
+            for k in todo:
+                run.batch(k, cpath, sharding, None)
+        else:  # one checkpoint per batch: several are in progress at once
+            run.concurrently(todo, cpath, jax.local_devices()[:n_workers])
+    finally:
+        if run.bar is not None:
+            run.bar.close()
+
+    data = _assemble(arrays, layout)
+    if sh.is_writer():
+        _write(out_path, sweep, data, meta["wall_seconds"])
+        for k in range(len(layout.batches)):
+            checkpoint.maybe_remove(f"{cpath}.b{k}")
+        checkpoint.maybe_remove(cpath)
+        checkpoint.maybe_remove(ppath)
+    return SweepResult(str(out_path), data, meta["wall_seconds"], layout,
+                       n_workers if n_workers > 1 else sh.n_devices(sharding),
+                       meta["slot_steps"], run.last_state, n_workers)
+
+
+class _Stop(Exception):
+    """Raised inside a worker after its checkpoint when the sweep is being stopped."""
+
+
+class _BatchRun:
+    """Runs batches of a sweep (one at a time, or one per worker thread) and
+    records their results; shared state is touched under ``lock``."""
+
+    def __init__(self, sweep, layout, meta, arrays, ppath, resume, on_chunk, bar):
+        import threading
+
+        self.sweep, self.layout, self.meta, self.arrays = sweep, layout, meta, arrays
+        self.ppath, self.resume, self.on_chunk, self.bar = ppath, resume, on_chunk, bar
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.last_state = None
+        from . import sharding as sh
+
+        self.model = sh.grid_model(sweep.scenes).with_capacity(*meta["capacity"])
+
+    def batch(self, k: int, cpath: str, sharding, device):
+        """Run batch ``k`` to the end and record it. ``device``: place it there
+        (a worker) instead of sharding it over the mesh."""
+        import numpy as np
+
+        from . import checkpoint
+        from . import sharding as sh
+        from .errors import SimulationError
+        from .measure import measure
+        from .runner import Runner
+
+        sweep, layout, meta = self.sweep, self.layout, self.meta
+        points = layout.batches[k]
         config = _batch_config(sweep, layout, k)
         record = {}
-
-        def after_chunk(r, k=k):
-            record["boundary"] = (r.model, r.params, r.state, r.wall_seconds, r.reallocations)
-            if bar is not None:
-                bar(r, k, meta)
-            if on_chunk is not None:
-                on_chunk(r, k)
+        place = (lambda t: sh.put_batch(t, sharding)) if device is None else (
+            lambda t: jax_device_put(t, device))
 
         def save(r):
             host = _Boundary(r.model, sh.to_host(r.params), sh.to_host(r.state), r.wall_seconds,
@@ -397,58 +456,121 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
             if sh.is_writer():
                 checkpoint.save(cpath, host, config)
 
+        def after_chunk(r):
+            record["boundary"] = (r.model, r.params, r.state, r.wall_seconds, r.reallocations)
+            with self.lock:
+                if self.bar is not None:
+                    self.bar(r, k, meta)
+                if self.on_chunk is not None:
+                    self.on_chunk(r, k)
+            if self.stop.is_set():
+                save(r)
+                raise _Stop
+
         options = dict(chunk_steps=sweep.chunk_steps, progress=after_chunk, checkpoint=save,
                        checkpoint_seconds=sweep.checkpoint_seconds)
-        if resume and os.path.exists(cpath) and checkpoint.read_header(cpath).config == config:
-            ck = checkpoint.load(cpath, config)
-            runner = checkpoint.restore(ck, **options)
-            runner.params = sh.put_batch(runner.params, sharding)
-            runner.state = sh.put_batch(runner.state, sharding)
+        if self.resume and os.path.exists(cpath) and checkpoint.read_header(cpath).config == config:
+            runner = checkpoint.restore(checkpoint.load(cpath, config), **options)
+            runner.params, runner.state = place(runner.params), place(runner.state)
         else:
-            sim = sh.placed_batch(sweep.scenes, list(points), layout.sizes[k],
-                                  layout.model(sweep.scenes, k, model), sharding)
-            runner = Runner(sim.model, sim.params, sim.state, **options)
+            with self.lock:
+                start = layout.model(sweep.scenes, k, self.model)
+            sim = sh.batch_simulation([sweep.scenes[i] for i in
+                                       sh.pad_indices(points, layout.sizes[k])], start)
+            runner = Runner(sim.model, place(sim.params), place(sim.state), **options)
         try:
             runner.run_deposition(max_steps=sweep.options.max_steps or None)
         except KeyboardInterrupt:
             if "boundary" in record:
                 save(_Boundary(*record["boundary"]))
-            if bar is not None:
-                bar.close()
             raise
         except SimulationError as exc:
-            if bar is not None:
-                bar.close()
             b = int(np.argmax(np.asarray(sh.to_host(runner.state.error)) != 0))
             point = int(sh.pad_indices(points, layout.sizes[k])[b])
             what = str(exc).removeprefix(f"scene {b}, ")
             raise SweepError(f"grid point {point} ({sweep.label(point)}): {what}") from None
-        if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
+        if jax_process_count() > 1:  # measure host copies: cheap next to the deposition
             found = measure(runner.model, *sh.to_host((runner.params, runner.state)))
         else:
             found = measure(runner.model, runner.params, runner.state)
         part = _host_results(runner, len(points), found)
-        arrays.update({f"b{k}/{name}": v for name, v in part.items()})
-        meta["done"].append(k)
-        meta["wall_seconds"] += runner.wall_seconds
-        meta["slot_steps"] += int(layout.sizes[k] * runner.model.n_slots
-                                  * int(np.max(part["steps"])))
-        if layout.batching == "grid":  # later batches start at the capacity grown to
-            meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
-            model = model.with_capacity(*meta["capacity"])
-        if sh.is_writer():
-            _write_parts(ppath, meta, arrays)
-            checkpoint.maybe_remove(cpath)
-    if bar is not None:
-        bar.close()
+        with self.lock:
+            self.arrays.update({f"b{k}/{name}": v for name, v in part.items()})
+            meta["done"].append(k)
+            meta["wall_seconds"] += runner.wall_seconds
+            meta["slot_steps"] += int(layout.sizes[k] * runner.model.n_slots
+                                      * int(np.max(part["steps"])))
+            if layout.batching == "grid":  # later batches start at the capacity grown to
+                meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
+                self.model = self.model.with_capacity(*meta["capacity"])
+            if sh.is_writer():
+                _write_parts(self.ppath, meta, self.arrays)
+                checkpoint.maybe_remove(cpath)
+            self.last_state = runner.state
 
-    data = _assemble(arrays, layout)
-    if sh.is_writer():
-        _write(out_path, sweep, data, meta["wall_seconds"])
-        checkpoint.maybe_remove(cpath)
-        checkpoint.maybe_remove(ppath)
-    return SweepResult(str(out_path), data, meta["wall_seconds"], layout, devices,
-                       meta["slot_steps"], None if runner is None else runner.state)
+    def concurrently(self, todo: list, cpath: str, devices: list):
+        """Batches ``todo`` as a queue served by one thread per device (CPU
+        workers: each integrates its batch on its own core), costliest first."""
+        import concurrent.futures as cf
+        import queue
+
+        order = sorted(todo, key=lambda k: -self._cost(k))
+        jobs = queue.Queue()
+        for k in order:
+            jobs.put(k)
+
+        def worker(device):
+            while not self.stop.is_set():
+                try:
+                    k = jobs.get_nowait()
+                except queue.Empty:
+                    return
+                self.batch(k, f"{cpath}.b{k}", None, device)
+
+        if len(devices) == 1:  # resumed where there is one device
+            for k in order:
+                self.batch(k, f"{cpath}.b{k}", None, None)
+            return
+        pool = cf.ThreadPoolExecutor(max_workers=len(devices))
+        futures = [pool.submit(worker, d) for d in devices]
+        try:
+            errors = []
+            for f in cf.as_completed(futures):
+                exc = f.exception()
+                if exc is not None and not isinstance(exc, _Stop):
+                    errors.append(exc)
+                    self.stop.set()
+            if errors:
+                raise errors[0]
+        except KeyboardInterrupt:
+            self.stop.set()  # every worker checkpoints at its next chunk boundary
+            cf.wait(futures)
+            raise
+        finally:
+            pool.shutdown(wait=True)
+        if self.stop.is_set():
+            raise KeyboardInterrupt
+
+    def _cost(self, k: int) -> float:
+        """Relative cost of batch ``k``: slots x grains fed (a deposition's length
+        grows with its grain count)."""
+        from . import sharding as sh
+
+        shapes = [sh.own_shapes(self.sweep.scenes[i]) for i in self.layout.batches[k]]
+        return self.layout.sizes[k] * max(n * capacity for n, capacity, _ in shapes) * max(
+            self.sweep.scenes[i].n_grains for i in self.layout.batches[k])
+
+
+def jax_device_put(tree, device):
+    import jax
+
+    return jax.device_put(tree, device)
+
+
+def jax_process_count() -> int:
+    import jax
+
+    return jax.process_count()
 
 
 @dataclass
@@ -516,26 +638,31 @@ class _Progress:
         self.n_points = sweep.n_points
         self.grains = [s.n_grains for s in sweep.scenes]
         self.t0 = time.perf_counter()
-        self.first = None
+        self.live = {}  # batch -> (grains fed, points done, steps) at its last chunk
+        self.advanced = 0  # steps integrated by every batch since the first report
 
     def __call__(self, runner, k: int, meta: dict):
         import numpy as np
 
-        points = self.layout.batches[k]
+        n = len(self.layout.batches[k])
         s = runner.state
-        inserted = np.asarray(s.feed.inserted)[:len(points)]
-        done_now = np.asarray(s.feed.done)[:len(points)]
-        before = [i for j in meta["done"] for i in self.layout.batches[j]]
-        fed = int(inserted.sum()) + sum(self.grains[i] for i in before)
-        done = int(done_now.sum()) + len(before)
         steps = int(np.max(np.asarray(s.step)))
-        if self.first is None or self.first[0] != k:  # steps count from each batch's start
-            self.first = (k, time.perf_counter(), steps)
-        rate = (steps - self.first[2]) / max(time.perf_counter() - self.first[1], 1e-9)
+        previous = self.live.get(k)
+        self.advanced += steps - previous[2] if previous else 0
+        self.live[k] = (int(np.asarray(s.feed.inserted)[:n].sum()),
+                        int(np.asarray(s.feed.done)[:n].sum()), steps)
+        finished = [j for j in meta["done"] if j != k]
+        running = [j for j in self.live if j not in finished]
+        fed = sum(self.grains[i] for j in finished for i in self.layout.batches[j])
+        fed += sum(self.live[j][0] for j in running)
+        done = sum(len(self.layout.batches[j]) for j in finished)
+        done += sum(self.live[j][1] for j in running)
+        rate = self.advanced / max(time.perf_counter() - self.t0, 1e-9)
         frac = fed / max(self.total, 1)
         bar = "#" * int(20 * frac) + "-" * (20 - int(20 * frac))
+        batches = ",".join(str(j + 1) for j in sorted(running))
         self.stream.write(
-            f"\r[{bar}] batch {k + 1}/{len(self.layout.batches)}  grains {fed}/{self.total}  "
+            f"\r[{bar}] batch {batches}/{len(self.layout.batches)}  grains {fed}/{self.total}  "
             f"points done {done}/{self.n_points}  step {steps}  {rate:,.0f} steps/s  "
             f"{time.perf_counter() - self.t0:,.0f} s   ")
         self.stream.flush()
@@ -563,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what a batch holds: one static model for the whole grid (grid), "
                         "points of equal shapes with their own model (shape); default: "
                         "[sweep] batching, auto = shape on CPU, grid on accelerators")
+    p.add_argument("--workers", type=int, default=-1, metavar="N",
+                   help="batches integrated at once, one per device (default: [sweep] "
+                        "workers; 0 = one per CPU core on CPU, 1 elsewhere)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (one process per host)")
@@ -605,6 +735,8 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
         if args.max_batch < 0:
             raise ConfigError(f"max_batch (--max-batch): must be >= 1, got {args.max_batch}")
+        if args.workers < -1:
+            raise ConfigError(f"workers (--workers): must be >= 0, got {args.workers}")
         sweep = load_sweep(args.file)
         check_output_file(args.out, "out")
         if args.resume:
@@ -615,6 +747,11 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
 
+    workers = args.workers if args.workers >= 0 else sweep.options.workers
+    if not args.resume and workers != 1:
+        from .sharding import request_cpu_devices
+
+        request_cpu_devices(workers or os.cpu_count() or 1, sweep.n_points)
     import jax
 
     if args.distributed:
@@ -631,7 +768,8 @@ def main(argv=None) -> int:
         previous = None
     try:
         result = run_sweep(sweep, args.out, resume=args.resume, progress=not args.no_progress,
-                           max_batch=args.max_batch, batching=args.batching)
+                           max_batch=args.max_batch, batching=args.batching,
+                           workers=args.workers)
     except KeyboardInterrupt:
         print(f"jaxdem sweep: interrupted; continue with --resume ({parts_path(args.out)})",
               file=sys.stderr)
@@ -666,6 +804,7 @@ def summary(sweep: Sweep, result: SweepResult) -> str:
         lines.append(row + f"{bool(d['relaxed'][i])!s:>9}{int(d['steps'][i]):>9}")
     wall = result.wall_seconds
     rate = result.slot_steps / wall if wall > 0 else math.nan
+    summed = f" summed over {result.workers} workers" if result.workers > 1 else ""
     lay = result.layout
     memory = (f" (measured {lay.per_point_bytes / 2**20:.1f} MiB per point, "
               f"{lay.available_bytes / 2**30:.1f} GiB available per device)"
@@ -674,7 +813,8 @@ def summary(sweep: Sweep, result: SweepResult) -> str:
     lines.append(f"{sweep.n_points} points in {len(lay.batches)} batch(es) of "
                  f"{'/'.join(map(str, sizes))} ({lay.batching} model) on "
                  f"{result.n_devices} device(s){memory}; "
-                 f"{wall:.1f} s integrating, {rate:,.0f} rod-steps/s (slots, padding included); "
+                 f"{wall:.1f} s integrating{summed}, {rate:,.0f} rod-steps/s per worker (slots, "
+                 "padding included); "
                  f"wrote {result.path}")
     return "\n".join(lines)
 

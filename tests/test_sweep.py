@@ -265,6 +265,58 @@ def test_shape_batches_run_each_group_in_its_own_shapes(tiny, tmp_path):
     assert result.layout.model(sweep.scenes, 0, grid).cell_capacity < grid.cell_capacity
 
 
+def _worker_sweep(tiny):
+    """tiny.toml as a worker sweep: one point per batch, each in its own shapes."""
+    return parse_sweep(tiny.text.replace('batching = "grid"', 'batching = "shape"')
+                       .replace("max_batch = 2", "max_batch = 1").replace("workers = 1",
+                                                                           "workers = 2"))
+
+
+def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
+    """Two CPU devices, two workers: batches run at once, one per device thread,
+    and every row equals the same batch run alone (one worker, one device), bit
+    for bit. Interrupted (SIGINT) with both batches in progress, the sweep
+    leaves one checkpoint per batch and resumes, on one device, to the same result."""
+    sweep = _worker_sweep(tiny)
+    alone = run_sweep(sweep, str(tmp_path / "alone.h5"), progress=False, workers=1)
+    assert alone.layout.batches == ((0,), (1,), (2,), (3,)) and alone.workers == 1
+    ref = io.read_result(str(tmp_path / "alone.h5"))
+    toml = tmp_path / "workers.toml"
+    toml.write_text(sweep.text)
+    out = str(tmp_path / "workers.h5")
+    code = textwrap.dedent(f"""
+        import json, os, signal, threading, jax
+        from jaxdem.sweep import load_sweep, run_sweep
+        sweep = load_sweep({str(toml)!r}).replace_options(checkpoint_seconds=1e9)
+        counts, threads, sent = {{}}, set(), []
+        def on_chunk(runner, k):
+            counts[k] = counts.get(k, 0) + 1
+            threads.add(threading.get_ident())
+            if not sent and len(counts) == 2 and min(counts.values()) >= 3:
+                sent.append(k)
+                os.kill(os.getpid(), signal.SIGINT)
+        try:
+            run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
+        except KeyboardInterrupt:
+            print(json.dumps(dict(devices=len(jax.devices()), threads=len(threads),
+                                  ckpts=sorted(f for f in os.listdir({str(tmp_path)!r})
+                                               if ".ckpt" in f))))
+    """)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=900,
+        env=_subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert proc.returncode == 0 and proc.stdout.strip(), proc.stderr[-3000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["devices"] == 2 and info["threads"] == 2
+    assert len(info["ckpts"]) == 2 and all(".ckpt.b" in f for f in info["ckpts"])
+    assert not os.path.exists(out)
+    resumed = run_sweep(load_sweep(str(toml)), out, resume=True, progress=False)
+    assert resumed.workers == 2 and not any(".ckpt" in f for f in os.listdir(tmp_path))
+    got = io.read_result(out)
+    for key in ("steps", "relaxed", "state/active", "state/position", "state/angle"):
+        assert np.array_equal(got[key], ref[key]), key
+
+
 BAD = [
     ("[scene]\nn_grain = 3\n[grid]\naspect_ratio = [2]\n", "n_grain"),
     ("[grid]\naspect_ratio = [2]\nbond_numbr = [0]\n", "bond_numbr"),
@@ -282,6 +334,7 @@ BAD = [
     ("[grid]\naspect_ratio = [2]\ndtype = [\"float32\", \"float64\"]\n", "grid.dtype"),
     ("[grid]\naspect_ratio = [2]\n[sweep]\nmax_batch = -1\n", "max_batch"),
     ("[grid]\naspect_ratio = [2]\n[sweep]\nbatching = \"fast\"\n", "batching"),
+    ("[grid]\naspect_ratio = [2]\n[sweep]\nworkers = -2\n", "workers"),
     ("[scene]\naspect_ratio = 3\n[grid]\naspect_ratio = [2]\n", "grid.aspect_ratio"),
 ]
 
