@@ -130,8 +130,12 @@ class Runner:
     def _compiled(self, model: Model, length: int, state: SimState):
         """The chunk executable for these shapes; compile time is counted apart."""
         args = (self.params, state)
+        leaves = jax.tree_util.tree_leaves(args)
+        # a program is compiled for its arguments' devices: sweep workers run
+        # the same model on several
+        placement = str(getattr(leaves[0], "sharding", "")) if leaves else ""
         key = (model, length, jax.tree_util.tree_structure(args),
-               tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(args)))
+               tuple((x.shape, str(x.dtype)) for x in leaves), placement)
         if key not in _COMPILED:
             t0 = time.perf_counter()
             _COMPILED[key] = chunk_fn(model, length).lower(self.params, state).compile()

@@ -266,8 +266,11 @@ def test_shape_batches_run_each_group_in_its_own_shapes(tiny, tmp_path):
 
 
 def _worker_sweep(tiny):
-    """tiny.toml as a worker sweep: one point per batch, each in its own shapes."""
+    """tiny.toml as a worker sweep: one point per batch, each in its own shapes;
+    Bo_g in {1e3, 2e3}, so two points share a static model (and its compiled
+    program, which each device needs compiled for itself)."""
     return parse_sweep(tiny.text.replace('batching = "grid"', 'batching = "shape"')
+                       .replace("bond_number = [0, 1e3]", "bond_number = [1e3, 2e3]")
                        .replace("max_batch = 2", "max_batch = 1").replace("workers = 1",
                                                                            "workers = 2"))
 
@@ -288,6 +291,16 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
         import json, os, signal, threading, jax
         from jaxdem.sweep import load_sweep, run_sweep
         sweep = load_sweep({str(toml)!r}).replace_options(checkpoint_seconds=1e9)
+        # one model, compiled for device 0, then run on device 1: compiled again there
+        from jaxdem.model import prepare_deposition
+        from jaxdem.runner import Runner
+        sim = prepare_deposition(sweep.scenes[0])
+        for dev in jax.devices():
+            r = Runner.from_simulation(sim._replace(params=jax.device_put(sim.params, dev),
+                                                    state=jax.device_put(sim.state, dev)),
+                                       chunk_steps=10)
+            r.advance(10)
+            assert r.state.grains.position.devices() == {{dev}}
         counts, threads, sent = {{}}, set(), []
         def on_chunk(runner, k):
             counts[k] = counts.get(k, 0) + 1
