@@ -10,8 +10,12 @@ Method (variable projection): for a given ``h_s`` the best ``sigma_m`` is linear
 one-dimensional search over ``h_s``: a log-spaced grid, then golden-section
 refinement between the neighbours of the best grid point. No starting guess,
 no divergence, a fixed number of operations (jittable, vmappable). ``h_s`` is
-confined to ``[hs_min, hs_max]``: a profile still linear at the deepest point
-(no saturation within the pile) returns ``h_s`` near ``hs_max``; check it.
+confined to ``[hs_min, hs_max]``. A fit is *resolved* when it has at least
+three points, a positive ``sigma_m`` and an ``h_s`` off the ends of that range
+by more than one grid step: a profile still linear at the deepest point (no
+saturation within the pile) runs to ``hs_max``, one saturated above the first
+fitted point runs to ``hs_min``. Unresolved fits return NaN for ``sigma_m`` and
+``h_s`` (the residual and point count stay, to show why).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ class JanssenFit(NamedTuple):
     hs: jnp.ndarray  # () saturation depth in units of x (h_s / W)
     residual: jnp.ndarray  # () root-mean-square residual over the fitted points [N/m]
     n_points: jnp.ndarray  # () int32, points fitted
+    resolved: jnp.ndarray  # () bool, see the module docstring
 
 
 def janssen(x, sigma_m, hs):
@@ -57,7 +62,8 @@ def fit_janssen(x, pressure, mask=None, hs_min=1e-2, hs_max=1e2, n_grid: int = 9
         hs_min, hs_max: search range of ``h_s`` (units of ``x``).
         n_grid, n_refine: static grid size and golden-section iterations.
     Returns:
-        :class:`JanssenFit`; NaN fields if fewer than two points are fitted.
+        :class:`JanssenFit`; ``sigma_m`` and ``h_s`` NaN unless ``resolved``
+        (the residual NaN if fewer than two points are fitted).
     """
     x = jnp.asarray(x)
     pressure = jnp.asarray(pressure, x.dtype)
@@ -89,7 +95,11 @@ def fit_janssen(x, pressure, mask=None, hs_min=1e-2, hs_max=1e2, n_grid: int = 9
     sigma_m, sse = _project(xs, p, m, hs)
     n = jnp.sum(ok).astype(jnp.int32)
     enough = n >= 2
+    step = (math.log(hs_max) - math.log(hs_min)) / (n_grid - 1)
+    log_hs = jnp.log(hs)
+    inside = (log_hs > math.log(hs_min) + step) & (log_hs < math.log(hs_max) - step)
+    resolved = (n >= 3) & (sigma_m > 0) & inside
     nan = jnp.asarray(jnp.nan, x.dtype)
     rms = jnp.sqrt(sse / jnp.maximum(n, 1))
-    return JanssenFit(jnp.where(enough, sigma_m, nan), jnp.where(enough, hs, nan),
-                      jnp.where(enough, rms, nan), n)
+    return JanssenFit(jnp.where(resolved, sigma_m, nan), jnp.where(resolved, hs, nan),
+                      jnp.where(enough, rms, nan), n, resolved)

@@ -19,8 +19,8 @@ principal_bins             (np + 1,)    bin edges [rad]
 pressure_profile           (B, nh)      ``tr(sigma_bar)`` in a 5d x 5d RVE [N/m]
 pressure_depth             (nh,)        RVE centre depth ``x = h / W``
 pressure_fitted            (B, nh)      bool, points used by the Janssen fit
-janssen_sigma_m            (B,)         saturation stress [N/m]
-janssen_hs_over_w          (B,)         saturation depth ``h_s / W``
+janssen_sigma_m            (B,)         saturation stress [N/m] (NaN: fit not resolved)
+janssen_hs_over_w          (B,)         saturation depth ``h_s / W`` (NaN: not resolved)
 janssen_residual           (B,)         RMS residual of the fit [N/m]
 coordination               (B,)         mean contacts per grain, walls included
 grain_coordination         (B,)         mean grain-grain contacts per grain

@@ -302,7 +302,7 @@ def fig_pressure(data: dict, out_dir: str) -> str:
         sm, hs = float(m["janssen_sigma_m"][b]), float(m["janssen_hs_over_w"][b])
         if np.isfinite(sm) and np.isfinite(hs) and hs > 0:
             ax.plot(xs, sm * -np.expm1(-xs / hs), "-", color=colour, lw=1.2,
-                    label=rf"fit: $\sigma_m$ = {sm:.0f} N/m, $h_s/W$ = {hs:.2f}")
+                    label=rf"fit: $\sigma_m$ = {sm:.3g} N/m, $h_s/W$ = {hs:.2f}")
     ax.set_xlabel(r"depth $x = h / W$")
     ax.set_ylabel(r"pressure tr$\,\bar\sigma$ [N/m]")
     ax.set_xlim(left=0)

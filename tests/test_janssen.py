@@ -65,6 +65,19 @@ def test_mask_and_nan_leave_points_out():
     assert abs(float(unmasked.hs) / 1.2 - 1) > 0.02
 
 
+def test_unresolved_fits_give_nan():
+    """A profile still linear at the deepest RVE (no saturation in the pile), one
+    already flat at the first, and a negative one are not Janssen fits."""
+    linear = fit_janssen(jnp.asarray(X), jnp.asarray(300.0 * X))
+    flat = fit_janssen(jnp.asarray(X), jnp.full(X.shape, 40.0))
+    negative = fit_janssen(jnp.asarray(X), jnp.asarray(-2500.0 * -np.expm1(-X / 1.2)))
+    for fit in (linear, flat, negative):
+        assert not bool(fit.resolved)
+        assert np.isnan(float(fit.sigma_m)) and np.isnan(float(fit.hs))
+        assert np.isfinite(float(fit.residual)) and int(fit.n_points) == X.size
+    assert bool(fit_janssen(jnp.asarray(X), jnp.asarray(2500.0 * -np.expm1(-X / 1.2))).resolved)
+
+
 def test_too_few_points_give_nan():
     fit = fit_janssen(jnp.asarray(X[:3]), jnp.asarray([1.0, np.nan, np.nan]))
     assert np.isnan(float(fit.sigma_m)) and np.isnan(float(fit.hs))
