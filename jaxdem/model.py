@@ -238,10 +238,12 @@ def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gr
     )
 
 
-def warn_unstable(scene: Scene, ts: TimeStep):
-    if scene.dt > 0 and scene.dt > ts.stable_dt:
+def warn_unstable(scene: Scene, ts: TimeStep, dt: float = 0.0):
+    """Warn when the time step (``dt`` if given, else ``Scene.dt``) exceeds the stable limit."""
+    dt = dt or scene.dt
+    if dt > 0 and dt > ts.stable_dt:
         warnings.warn(
-            f"dt: {scene.dt:.3g} s is above the stable limit {ts.stable_dt:.3g} s "
+            f"dt: {dt:.3g} s is above the stable limit {ts.stable_dt:.3g} s "
             f"(contact time {ts.contact_time:.3g} s / 10)", RuntimeWarning, stacklevel=3)
 
 
@@ -325,7 +327,7 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
         position, angle, velocity, angular_velocity, half_length, walls, dt)
     n = position.shape[0]
     ts = time_step(scene)
-    warn_unstable(scene, ts)
+    warn_unstable(scene, ts, dt)
     dt = dt or ts.dt
     dtype = dtype_of(scene)
     w = scene.width

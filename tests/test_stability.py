@@ -75,7 +75,8 @@ def test_extreme_deposition_relaxes_with_small_overlaps(name):
     pos = np.asarray(g.position)[:n]
     assert np.all(np.isfinite(pos)) and np.all(np.isfinite(np.asarray(g.velocity)[:n]))
     # inside the box: the walls' inner faces are at x = 0, x = W and y = 0
-    assert np.all(pos[:, 0] > 0.0) and np.all(pos[:, 0] < scene.box_width) and np.all(pos[:, 1] > 0.0)
+    assert np.all(pos[:, 0] > 0.0) and np.all(pos[:, 0] < scene.box_width)
+    assert np.all(pos[:, 1] > 0.0)
     overlap = largest_overlap(runner)
     assert 0.0 < overlap < 0.01, f"{name}: largest overlap {overlap:.3g} w"
     if scene.bond_number > 0:
@@ -111,7 +112,8 @@ def _energy_and_bound_fn(model, params, state):
     """
     g = state.grains
     n = model.n_slots
-    kinetic = 0.5 * jnp.sum(g.mass * jnp.sum(g.velocity**2, axis=1) + g.inertia * g.angular_velocity**2)
+    kinetic = 0.5 * jnp.sum(g.mass * jnp.sum(g.velocity**2, axis=1)
+                            + g.inertia * g.angular_velocity**2)
     potential = jnp.sum(g.mass * params.gravity * g.position[:, 1])
     c = list_forces(model, params, g, state.contacts)
     nb = state.contacts.neighbors
@@ -121,9 +123,11 @@ def _energy_and_bound_fn(model, params, state):
     d = jnp.where(c.overlap > 0, c.overlap, 0.0)
     hertz = jnp.sum(twice[..., None] * 0.4 * params.k_n * d**2.5)
     deepest = jnp.max(c.overlap, axis=-1)
-    cohesive_wall = jnp.where(is_grain, 1.0, params.wall_cohesion[jnp.clip(nb - n, 0, model.n_walls - 1)])
+    wall_flag = params.wall_cohesion[jnp.clip(nb - n, 0, model.n_walls - 1)]
+    cohesive_wall = jnp.where(is_grain, 1.0, wall_flag)
     engaged = listed & (deepest > -params.cohesion_range) & (cohesive_wall > 0)
-    well = params.cohesion_acceleration * g.mass[:, None] * (params.cohesion_range + jnp.maximum(deepest, 0.0))
+    depth = params.cohesion_range + jnp.maximum(deepest, 0.0)
+    well = params.cohesion_acceleration * g.mass[:, None] * depth  # equal grains: F_c = Bo m g
     return kinetic + potential + hertz, jnp.sum(jnp.where(engaged, twice * well, 0.0))
 
 
@@ -182,6 +186,11 @@ def test_time_step_twice_the_stable_limit_warns_before_the_run():
             warnings.simplefilter("always")
             prepare(scene.replace(dt=stable))
         assert not [w for w in caught if "stable limit" in str(w.message)]
+    # a time step passed to prepare_configuration is checked the same way
+    stable = time_step(LONG).stable_dt
+    with pytest.warns(RuntimeWarning, match=r"^dt: .* above the stable limit"):
+        sim = long_rods(dt=2.0 * stable)
+    assert float(sim.params.dt) == pytest.approx(2.0 * stable)
 
 
 @pytest.mark.parametrize("factor", [2.0, 20.0])
@@ -208,7 +217,7 @@ def test_unstable_time_step_stops_with_step_and_grain_never_nan(factor):
 COHESIVE = Scene(aspect_ratio=3.0, bond_number=1e3, cohesion_range=1e-4)  # float32 default
 
 
-def two_rods(height, gap, dtype):
+def two_rods(height, gap):
     """Rod 1 lying on rod 0 at ``height`` [w], surface gap ``gap`` [w] (< 0: overlap)."""
     return [[10.0, height], [10.0, height + 1.0 + gap]], [0.0, 0.0]
 
@@ -216,7 +225,7 @@ def two_rods(height, gap, dtype):
 def test_float32_refuses_a_tall_cohesive_box_and_float64_accepts_it():
     # spacing 6.1e-5 w near 600 w: more than a quarter of d_c = 1e-4 w
     assert float32_spacing(600.0) == pytest.approx(2.0**-14)
-    pos, angle = two_rods(600.0, -5e-5, "float32")
+    pos, angle = two_rods(600.0, -5e-5)
     with pytest.raises(ConfigError, match=r"^dtype: .*float64"):
         prepare_configuration(COHESIVE, pos, angle)
     # a deposition whose box is that tall is refused before anything is compiled
@@ -259,7 +268,7 @@ def test_float32_far_from_the_origin_cannot_resolve_the_cohesion_range():
     for height in (10.0, 600.0):
         errs = []
         for gap in np.linspace(-8e-5, 8e-5, 17):
-            pos, angle = two_rods(height, float(gap), "float32")
+            pos, angle = two_rods(height, float(gap))
             got = _pair_overlap(jnp.asarray(pos, jnp.float32), jnp.asarray(angle, jnp.float32))
             errs.append(abs(float(got) + gap))
         errors[height] = max(errs)
@@ -275,7 +284,7 @@ def test_float64_resolves_overlap_and_cohesion_range_hundreds_of_widths_up():
     forces = {}
     for height in (0.75, 600.0):
         for gap in (-3e-5, 5e-5, 1.5e-4):  # overlapping, inside d_c, outside d_c
-            pos, angle = two_rods(height, gap, "float64")
+            pos, angle = two_rods(height, gap)
             sim = prepare_configuration(scene, pos, angle, gravity=False, extent=610.0)
             fy = float(sim.state.grains.acceleration[1, 1]) * mass
             forces[height, gap] = fy
@@ -285,7 +294,8 @@ def test_float64_resolves_overlap_and_cohesion_range_hundreds_of_widths_up():
         cohesion = f_c if gap < scene.cohesion_range else 0.0
         expected = hertz - cohesion
         for height in (0.75, 600.0):
-            assert forces[height, gap] == pytest.approx(expected, rel=1e-6, abs=1e-9 * f_c), (height, gap)
+            got = forces[height, gap]
+            assert got == pytest.approx(expected, rel=1e-6, abs=1e-9 * f_c), (height, gap)
 
 
 # ------------------------------------------------------------ 5. nearly parallel rods
@@ -351,7 +361,8 @@ def test_nearly_parallel_rods_force_and_torque_continuous(offset, dtype):
     for t, f, m, fh, mh in zip(TILTS, force, torque, fy_hand, torque_hand):
         assert f[1] == pytest.approx(fh, rel=rel), t
         assert abs(f[0]) <= fy0 * (abs(t) + tilt_noise + rel), t  # the normal turns with the rod
-        assert abs(m - mh) <= 0.02 * kappa * abs(t) + kappa * tilt_noise + rel * fy0 * abs(levers).max(), t
+        bound = 0.02 * kappa * abs(t) + kappa * tilt_noise + rel * fy0 * abs(levers).max()
+        assert abs(m - mh) <= bound, t
     if dtype == "float64":
         # the slope through zero, and nothing at zero beyond round-off for the aligned pair
         slope = (torque[5] - torque[1]) / (TILTS[5] - TILTS[1])
