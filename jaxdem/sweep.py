@@ -435,6 +435,7 @@ class _BatchRun:
     def batch(self, k: int, cpath: str, sharding, device):
         """Run batch ``k`` to the end and record it. ``device``: place it there
         (a worker) instead of sharding it over the mesh."""
+        import jax
         import numpy as np
 
         from . import checkpoint
@@ -448,7 +449,7 @@ class _BatchRun:
         config = _batch_config(sweep, layout, k)
         record = {}
         place = (lambda t: sh.put_batch(t, sharding)) if device is None else (
-            lambda t: jax_device_put(t, device))
+            lambda t: jax.device_put(t, device))
 
         def save(r):
             host = _Boundary(r.model, sh.to_host(r.params), sh.to_host(r.state), r.wall_seconds,
@@ -489,7 +490,7 @@ class _BatchRun:
             point = int(sh.pad_indices(points, layout.sizes[k])[b])
             what = str(exc).removeprefix(f"scene {b}, ")
             raise SweepError(f"grid point {point} ({sweep.label(point)}): {what}") from None
-        if jax_process_count() > 1:  # measure host copies: cheap next to the deposition
+        if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
             found = measure(runner.model, *sh.to_host((runner.params, runner.state)))
         else:
             found = measure(runner.model, runner.params, runner.state)
@@ -548,29 +549,15 @@ class _BatchRun:
             raise
         finally:
             pool.shutdown(wait=True)
-        if self.stop.is_set():
-            raise KeyboardInterrupt
 
     def _cost(self, k: int) -> float:
-        """Relative cost of batch ``k``: slots x grains fed (a deposition's length
-        grows with its grain count)."""
+        """Relative cost of batch ``k``: work per step (batch x slots x K) times
+        the grains fed (a deposition's length grows with them)."""
         from . import sharding as sh
 
         shapes = [sh.own_shapes(self.sweep.scenes[i]) for i in self.layout.batches[k]]
         return self.layout.sizes[k] * max(n * capacity for n, capacity, _ in shapes) * max(
             self.sweep.scenes[i].n_grains for i in self.layout.batches[k])
-
-
-def jax_device_put(tree, device):
-    import jax
-
-    return jax.device_put(tree, device)
-
-
-def jax_process_count() -> int:
-    import jax
-
-    return jax.process_count()
 
 
 @dataclass
