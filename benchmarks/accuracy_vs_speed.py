@@ -20,12 +20,17 @@ float32, dt = t_c / 20).
 
 Every setting runs alone, in its own process: batching settings that share a
 static model (``jaxdem.model.prepare_depositions``) gave no throughput gain for
-100-grain scenes on this CPU (B = 4 ran at 0.96x the particle-steps/s of
-B = 1) and would hide per-setting wall time; its compiled step is cached on disk
-so a repeated static model compiles once. Wall time excludes compilation (a
-warm-up chunk runs first on a throwaway copy of the state).
+100-grain scenes on this CPU (four seeds as one batch ran at 0.93x, in an earlier
+try 1.15x, the particle-steps/s of one scene: noise level), a batch runs until
+its slowest member is done, and per-setting wall time is what the table reports.
+The compiled step is cached on disk, so a repeated static model compiles once.
+Wall time excludes compilation (a warm-up chunk runs first on a throwaway copy of
+the state). On a shared machine wall times carry +-30 % noise (two identical
+runs differed by that much): ``steps`` is the deterministic cost, and the cost
+of one step is about 1.4x for float64 and 1.2x for Gear (best of three,
+interleaved, ``verlet/float32`` = 1).
 
-    python benchmarks/accuracy_vs_speed.py              # everything (~2 h, loaded 2 cores)
+    python benchmarks/accuracy_vs_speed.py --workers 2  # everything (~2 h, loaded 2 cores)
     python benchmarks/accuracy_vs_speed.py --report     # table + plot from saved runs
     python benchmarks/accuracy_vs_speed.py --quick      # smoke test, minutes
     python benchmarks/accuracy_vs_speed.py --only 'bo0/*'
@@ -81,8 +86,8 @@ def settings(quick: bool = False) -> list:
 
         for seed in REFERENCE_SEEDS:
             add("reference", f"seed{seed}", **REFERENCE, seed=seed)
-        for frac in (3, 5, 10, 20, 50, 100):
-            add("dt", f"verlet-f32-1/{frac}", dt_fraction=float(frac))
+        for frac in (1.5, 2, 3, 5, 10, 20, 50, 100):
+            add("dt", f"verlet-f32-1/{frac:g}", dt_fraction=float(frac))
         for frac in (10, 20):
             add("integrator", f"gear-f32-1/{frac}", integrator="gear", dt_fraction=float(frac))
         add("dtype", "verlet-f64-1/20", dtype="float64")
@@ -185,7 +190,8 @@ def run_deposition(spec: dict) -> dict:
     overlap = float(_largest_overlap(runner.model, params, grains, one.contacts))
     mass = float(np.asarray(grains.mass)[0])
     weight_si = n * mass * scene.gravity  # N
-    bottom_pressure = float(m["bottom_load_fraction"][0]) * weight_si / (scene.box_width * scene.width)
+    box_m = scene.box_width * scene.width
+    bottom_pressure = float(m["bottom_load_fraction"][0]) * weight_si / box_m
     fitted = int(np.sum(np.asarray(m["pressure_fitted"][0])))
     pos = np.asarray(grains.position)
     finite = bool(np.all(np.isfinite(pos)))
@@ -230,7 +236,7 @@ def _use_compilation_cache():
 # ---- the elastic gas (energy drift) -------------------------------------------------------
 
 GAS = dict(n=16, box=40.0, speed=1000.0, duration=0.05)  # speed [w/s], duration [s]
-GAS_FRACTIONS = (3, 5, 10, 20, 50, 100)
+GAS_FRACTIONS = (1.5, 2, 3, 5, 10, 20, 50, 100)
 
 
 def gas_contact_time(scene, speed_w: float) -> float:
@@ -243,7 +249,8 @@ def gas_contact_time(scene, speed_w: float) -> float:
 
 
 def run_gas(spec: dict) -> dict:
-    """Energy drift of ``GAS['n']`` rods in a closed box: Hertz only (no damping, friction, gravity)."""
+    """Energy drift of ``GAS['n']`` rods in a closed box: Hertz only (no damping, friction,
+    gravity)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -389,25 +396,27 @@ def deposition_table(runs, tag) -> list:
         m = lambda key, spec: f"{_fmt(st[key][0], spec)} +- {_fmt(st[key][1], spec)}"  # noqa: E731
         e = _errors({k: st[k][0] for k, _, _ in QUANTITIES}, ref)
         lines.append(
-            f"| **{label}: mean +- seed std ({st['n']} seeds)** | 1/{frac} | {m('wall_s', '.0f')} | "
+            f"| **{label}: mean +- seed std ({st['n']} seeds)** | 1/{frac} | "
+            f"{m('wall_s', '.0f')} | "
             f"| | | {m('phi', '.4f')} | {_fmt(e['phi'], '+.1f')} "
             f"(std {_fmt(100 * st['phi'][1] / st['phi'][0], '.1f')}) | {m('order', '.3f')} | "
             f"{_fmt(e['order'], '+.3f')} | {m('bottom_pressure', '.3g')} | "
             f"{_fmt(e['bottom_pressure'], '+.0f')} "
-            f"(std {_fmt(100 * st['bottom_pressure'][1] / abs(st['bottom_pressure'][0]), '.0f')}) | "
+            f"(std {_fmt(100 * st['bottom_pressure'][1] / abs(st['bottom_pressure'][0]), '.0f')})"
+            " | "
             f"{m('load_balance', '.2f')} | {m('max_overlap', '.2g')} |")
     return lines
 
 
 def gas_table(runs) -> list:
     fracs = GAS_FRACTIONS
-    lines = ["| integrator, dtype | " + " | ".join(f"1/{f}" for f in fracs) + " |",
+    lines = ["| integrator, dtype | " + " | ".join(f"1/{f:g}" for f in fracs) + " |",
              "|---|" + "---|" * len(fracs)]
     for integ in ("verlet", "gear"):
         for dt in ("float32", "float64"):
             cells = []
             for f in fracs:
-                r = runs.get(f"gas/{integ}-{dt[-2:]}-1/{f}")
+                r = runs.get(f"gas/{integ}-{dt[-2:]}-1/{f:g}")
                 if r is None:
                     cells.append("")
                 elif r.get("failed"):
@@ -437,7 +446,8 @@ def recommendations(runs, tag) -> list:
                        f"({limit:.1f} %): **{best['group']}: {best['label']}** "
                        f"({best['wall_s']:.0f} s, error {_errors(best, ref)['phi']:+.1f} %)")
         else:
-            out.append(f"- no setting is within {label} the reference volume fraction ({limit:.1f} %)")
+            out.append(f"- no setting is within {label} the reference volume fraction "
+                       f"({limit:.1f} %)")
     failed = sorted(r["scene"]["dt_fraction"] for n, r in runs.items()
                     if n.startswith(tag + "/dt/") and r.get("failed"))
     stable = sorted(r["scene"]["dt_fraction"] for n, r in runs.items()
@@ -464,6 +474,10 @@ def plot(runs, path):
             sd = ref[key][1] / abs(ref[key][0]) * 100.0 if relative else ref[key][1]
             if math.isfinite(sd):
                 ax.axhspan(0, sd, color="0.85", label="seed std of the reference")
+            dflt = _reference(runs, tag, "default")
+            if dflt["n"] > 1:
+                sd = dflt[key][1] / abs(dflt[key][0]) * 100.0 if relative else dflt[key][1]
+                ax.axhline(sd, color="C6", ls="--", lw=1, label="seed std of the default")
             for n, r in runs.items():
                 if not n.startswith(tag + "/"):
                     continue
@@ -498,7 +512,8 @@ def write_report(runs, stem):
         lines += deposition_table(runs, tag)
         lines += ["", "Recommendations (computed):", ""] + recommendations(runs, tag)
     lines += ["", "## Energy drift of an elastic gas", "",
-              f"{GAS['n']} rods (d = 5, k_n = {STIFFNESS[0.0]:g}) in a closed {GAS['box']:g} w box, "
+              f"{GAS['n']} rods (d = 5, k_n = {STIFFNESS[0.0]:g}) in a closed {GAS['box']:g} w "
+              "box, "
               f"speed {GAS['speed']:g} w/s, no damping, friction or gravity, "
               f"{GAS['duration']:g} s; relative change of kinetic + Hertz energy, by dt / t_c "
               "(t_c: Hertz duration of a head-on tip collision at twice the speed).", ""]
@@ -512,7 +527,7 @@ def write_report(runs, stem):
 # ---- driver --------------------------------------------------------------------------------
 
 def gas_specs():
-    return [dict(name=f"gas/{integ}-{dt[-2:]}-1/{f}", group="gas", integrator=integ, dtype=dt,
+    return [dict(name=f"gas/{integ}-{dt[-2:]}-1/{f:g}", group="gas", integrator=integ, dtype=dt,
                  fraction=float(f))
             for integ in ("verlet", "gear") for dt in ("float32", "float64") for f in GAS_FRACTIONS]
 
