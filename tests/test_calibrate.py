@@ -4,7 +4,8 @@ Gradients of the restitution and sliding losses match central finite
 differences; both fits converge from a factor 3 away; gradients stay finite
 where contacts open and close and at the zero-distance branches of the
 geometry; checkpointing and scheduled rebuilds change memory, not numbers; a
-stale neighbour list is refused; the command line refuses bad input.
+seed batch (vmap) matches scene-by-scene runs; a stale neighbour list is
+refused; the command line refuses bad input and writes its report.
 
 Everything runs in float64 on short horizons with softened contacts, and the
 experiments share their compiled programs (same static model), so each
@@ -190,6 +191,21 @@ def test_scheduled_rebuilds_change_nothing(restitution):
     ev = C.evaluate(dataclasses.replace(restitution, rebuild_every=3, checkpoint_every=7), 3e3)
     assert ev.observable == pytest.approx(base.observable, rel=1e-12)
     assert int(ev.final.contacts.rebuilds) == int(base.final.contacts.rebuilds) + 34
+
+
+def test_batched_experiment_matches_one_by_one(restitution):
+    """A seed batch (vmap) gives each scene's own observable; the mean is reported."""
+    slow = _restitution_like(restitution, [[-1.0, 1.0], [1.0, 1.0]], [0.0, 0.0],
+                             [[0.01, 0], [-0.01, 0]])
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), restitution.sim.state,
+                                     slow.sim.state)
+    batch = dataclasses.replace(restitution, batched=True,
+                                sim=restitution.sim._replace(state=stacked))
+    ev = C.evaluate(batch, 3e3)
+    one = [C.evaluate(e, 3e3).observable for e in (restitution, slow)]
+    np.testing.assert_allclose(ev.per_seed, one, rtol=1e-12)
+    assert ev.observable == pytest.approx(np.mean(one), rel=1e-12)
+    assert one[0] != pytest.approx(one[1], rel=1e-3)  # Hertz + dashpot: e depends on speed
 
 
 def test_segment_length():

@@ -173,8 +173,9 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
         fd_step: for chaotic experiments: each step also takes a central finite
             difference of the loss (step ``fd_step`` in the log: a smoothed
             slope) and uses it instead of the gradient when the gradient is not
-            finite or disagrees in sign; after ``ad_patience`` such steps in a
-            row the gradient is no longer computed.
+            finite, disagrees in sign or differs in size by more than 10x;
+            after ``ad_patience`` such steps in a row the gradient is no longer
+            computed.
         bracket: ``(low, high)`` parameter values; if Adam has not converged,
             bisection on the observable inside the bracket finishes the job.
         progress: ``callable(iteration, value, observable, loss)`` after each step.
@@ -198,7 +199,10 @@ def calibrate(exp: Experiment, target: float, initial: float, tolerance: float,
         if abs(ev.observable - target) <= stop * tolerance * abs(target) and ev.valid:
             break
         if fd_step:
-            if not math.isfinite(grad) or np.sign(fd) != np.sign(grad):
+            # a chaotic rollout gives gradients of the right sign but absurd size,
+            # which would swamp Adam's moments: demand sign and size within 10x
+            ratio = grad / fd if fd != 0 else math.inf
+            if not (math.isfinite(ratio) and 0.1 <= ratio <= 10.0):
                 grad, fallbacks, strikes = fd, fallbacks + 1, strikes + 1
                 if use_ad and strikes >= ad_patience:
                     use_ad = False

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import sys
+import textwrap
 from typing import Optional
 
 import numpy as np
@@ -35,7 +36,7 @@ def plot_loss_curve(result: Calibration, path: str):
     h = result.history
     it = np.arange(len(h["loss"]))
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
-    ax[0].semilogy(it, np.maximum(np.asarray(h["loss"], float), 1e-300), "o-", ms=3)
+    ax[0].semilogy(it, np.maximum(np.asarray(h["loss"], float), 1e-16), "o-", ms=3)
     ax[0].set(xlabel="iteration", ylabel="loss (relative error)$^2$", title=result.experiment)
     ax[1].plot(it, h["observable"], "o-", ms=3)
     ax[1].axhline(result.target, color="k", lw=0.8)
@@ -43,8 +44,8 @@ def plot_loss_curve(result: Calibration, path: str):
                   color="0.85")
     ax[1].set(xlabel="iteration", ylabel=OBSERVABLES.get(result.experiment, "observable"))
     ax[2].semilogy(it, h["value"], "o-", ms=3)
-    ax[2].set(xlabel="iteration", ylabel=f"{result.parameter} [{UNITS.get(result.parameter, '-')}]",
-              title=result.method)
+    ax[2].set(xlabel="iteration", ylabel=f"{result.parameter} [{UNITS.get(result.parameter, '-')}]")
+    fig.suptitle(textwrap.fill(result.method, 140), fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -166,8 +167,10 @@ def run(args) -> Calibration:
         reference = args.reference or (20.0 if bond else 0.5)
         target = args.target or evaluate(exp, reference).observable
         initial = args.initial or 3.0 * reference
-        # chaotic: smoothed finite-difference fallback, bisection, stop at the tolerance
-        bracket, fd_step, stop = (reference / 10.0, reference * 10.0), 0.1, 1.0
+        # chaotic: smoothed finite-difference fallback, bisection inside a fixed
+        # physical range (not centred on the answer), stop at the tolerance
+        bracket = (1.0, 300.0) if bond else (0.05, 2.0)
+        fd_step, stop = 0.1, 1.0
         extra["reference"] = reference
         if args.study:
             extra["study"] = horizon_study(exp, reference, out=args.out)
