@@ -136,12 +136,21 @@ def scene_from_args(args) -> Scene:
 
 
 def check_output_file(path: str, option: str):
-    """Refuse a path whose directory is missing or not writable, or that is a directory."""
+    """Refuse a path that is a directory or cannot be written.
+
+    Its directory may be missing if its parent exists and is writable
+    (``results/run.h5`` in a fresh checkout): the writer creates it
+    (:func:`jaxdem.io.atomic_path`). A deeper missing path is refused as a likely
+    typo. Nothing is created here, so refused input leaves no trace.
+    """
     if os.path.isdir(path):
         raise ConfigError(f"{option}: {path} is a directory")
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
-        raise ConfigError(f"{option}: directory {directory} does not exist")
+        parent = os.path.dirname(directory)
+        if not (os.path.isdir(parent) and os.access(parent, os.W_OK | os.X_OK)):
+            raise ConfigError(f"{option}: directory {directory} does not exist")
+        return
     if not os.access(directory, os.W_OK | os.X_OK):
         raise ConfigError(f"{option}: directory {directory} is not writable")
 
@@ -154,7 +163,11 @@ def check_output_dir(path: str, option: str):
         if not os.access(path, os.W_OK | os.X_OK):
             raise ConfigError(f"{option}: directory {path} is not writable")
         return
-    check_output_file(path, option)
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise ConfigError(f"{option}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option}: directory {parent} is not writable")
 
 
 def _optional_module(name: str):

@@ -92,11 +92,14 @@ def fsync_dir(directory: str):
 def atomic_path(path: str):
     """Yield a temporary path next to ``path``; on success fsync it and rename it over.
 
+    ``path``'s directory is created if missing.
+
     On any exception (or interrupt) the temporary file is removed and ``path``
     is left as it was.
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".",
                                suffix=".tmp")
     os.close(fd)

@@ -133,6 +133,7 @@ def snapshot(result_path: str, png_path: str) -> str:
     """Fig. 1 of a result file written to ``png_path`` (the CLI's progress snapshots)."""
     fig = packing_figure(read_for_plot(result_path))
     FigureCanvasAgg(fig)
+    os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
     fig.savefig(png_path, dpi=120)
     return png_path
 

@@ -14,7 +14,7 @@ from jaxdem import checkpoint, cli, io
 from jaxdem import model as model_module
 from jaxdem.model import prepare_deposition
 from jaxdem.runner import Runner
-from jaxdem.scene import Scene
+from jaxdem.scene import ConfigError, Scene
 
 TINY_ARGS = ["--aspect", "2", "--bond", "0", "--particles", "8", "--seed", "3",
              "--insertion", "surface", "--drop-height", "2", "--feed-rate", "3000", "--k-n", "100",
@@ -66,7 +66,7 @@ BAD = [
     (["--config", "{dir}/missing.toml"], "config"),
     (["--out", "{dir}/no/such/dir/r.h5"], "out"),
     (["--out", "{dir}"], "out"),
-    (["--snapshot", "{dir}/nope/s.png"], "snapshot"),
+    (["--snapshot", "{dir}/nope/deeper/s.png"], "snapshot"),
     (["--resume"], "no checkpoint"),
     (["--resume", "--out", "{dir}/other/r.h5"], "mu is 0.3 there, 0.5 here"),
     (["--bogus", "1"], "unrecognized arguments"),
@@ -167,3 +167,19 @@ def test_deposit_end_to_end_with_config_overrides_and_snapshot(tmp_path, capsys)
     assert not (tmp_path / "r.h5.ckpt").exists()  # removed once the result is written
     assert (tmp_path / "snap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5", "scene.toml", "snap.png"]
+
+
+def test_output_into_a_new_directory(tmp_path):
+    """``--out results/run.h5`` in a fresh checkout: accepted, nothing created while
+    checking, the directory made by the writer; a deeper missing path is refused."""
+    from jaxdem.io import atomic_path
+
+    target = tmp_path / "results" / "run.h5"
+    cli.check_output_file(str(target), "out")
+    assert not (tmp_path / "results").exists()
+    with atomic_path(str(target)) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("written")
+    assert target.read_text() == "written"
+    with pytest.raises(ConfigError, match="^out: directory .* does not exist"):
+        cli.check_output_file(str(tmp_path / "a" / "b" / "run.h5"), "out")
