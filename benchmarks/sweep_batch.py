@@ -58,26 +58,39 @@ def timed(runner: Runner, steps: int, chunk: int):
 
 
 def horizon(sweep, steps: int, chunk: int, alone: bool):
+    """Fixed horizon: per point-step cost of each shape group as one batch (its
+    own shapes) against its points alone, and of the whole grid as one batch."""
+    from jaxdem import sharding as sh
+
     model = grid_model(sweep.scenes)
     sim = batch_simulation(sweep.scenes, model)
     batch = Runner(sim.model, sim.params, sim.state)
     b_first, b_run = timed(batch, steps, chunk)
+    run = steps - chunk
     print(f"grid batch of {sweep.n_points}: first chunk (compile) {b_first:.1f} s, "
-          f"{steps - chunk} steps in {b_run:.2f} s; list rebuilds "
-          f"{int(np.max(np.asarray(batch.state.contacts.rebuilds)))} in {steps} steps",
+          f"{run} steps in {b_run:.2f} s = {1e3 * b_run / run / sweep.n_points:.3f} ms per "
+          f"point-step; list rebuilds {int(np.max(np.asarray(batch.state.contacts.rebuilds)))}",
           flush=True)
     if not alone:
         return
     a_first = a_run = 0.0
-    for s in sweep.scenes:
-        r = Runner.from_simulation(prepare_deposition(s))
-        f, t = timed(r, steps, chunk)
-        a_first, a_run = a_first + f, a_run + t
-        print(f"  alone d={s.aspect_ratio:g} Bo={s.bond_number:g}: first chunk {f:.1f} s, "
-              f"run {t:.2f} s, rebuilds {int(np.asarray(r.state.contacts.rebuilds)[0])}",
-              flush=True)
+    for group in sh.shape_groups(sweep.scenes):
+        scenes = [sweep.scenes[i] for i in group]
+        g = batch_simulation(scenes, grid_model(scenes))
+        _, g_run = timed(Runner(g.model, g.params, g.state), steps, chunk)
+        own = []
+        for s in scenes:
+            r = Runner.from_simulation(prepare_deposition(s))
+            f, t = timed(r, steps, chunk)
+            a_first, a_run = a_first + f, a_run + t
+            own.append(t)
+        d = scenes[0].aspect_ratio
+        print(f"  d={d:g}: group of {len(group)} as one batch "
+              f"{1e3 * g_run / run / len(group):.3f} ms per point-step, alone "
+              f"{', '.join(f'{1e3 * t / run:.3f}' for t in own)} ms per step "
+              f"(alone / batch {sum(own) / g_run:.2f}x)", flush=True)
     print(f"one by one: first chunks (compile) {a_first:.1f} s, run {a_run:.2f} s")
-    print(f"ratio one-by-one / batch: run {a_run / b_run:.2f}x, "
+    print(f"ratio one-by-one / grid batch: run {a_run / b_run:.2f}x, "
           f"total {(a_first + a_run) / (b_first + b_run):.2f}x")
 
 

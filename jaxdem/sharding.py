@@ -213,7 +213,7 @@ def resolve_batching(batching: str) -> str:
 
     A CPU's cost per step is proportional to the slots it integrates, so a
     small point padded to the largest point's shapes pays for the padding (a
-    d = 2 point of the quick grid in the d = 10 point's shapes ran 2.5x
+    d = 2 point of the quick grid in the d = 10 point's shapes ran 2.3x
     slower); an accelerator integrates a wide batch in about the time of a
     narrow one, so one program for the whole grid is what fills it.
     """

@@ -278,8 +278,9 @@ def _worker_sweep(tiny):
 def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
     """Two CPU devices, two workers: batches run at once, one per device thread,
     and every row equals the same batch run alone (one worker, one device), bit
-    for bit. Interrupted (SIGINT) with both batches in progress, the sweep
-    leaves one checkpoint per batch and resumes, on one device, to the same result."""
+    for bit. Interrupted (SIGINT) with two batches in progress, the sweep leaves
+    a checkpoint for each unfinished one and resumes, on one device, to the same
+    result."""
     sweep = _worker_sweep(tiny)
     alone = run_sweep(sweep, str(tmp_path / "alone.h5"), progress=False, workers=1)
     assert alone.layout.batches == ((0,), (1,), (2,), (3,)) and alone.workers == 1
@@ -305,13 +306,17 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
         def on_chunk(runner, k):
             counts[k] = counts.get(k, 0) + 1
             threads.add(threading.get_ident())
-            if not sent and len(counts) == 2 and min(counts.values()) >= 3:
+            if not sent and len(counts) >= 2 and min(counts.values()) >= 3:
                 sent.append(k)
                 os.kill(os.getpid(), signal.SIGINT)
         try:
             run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
         except KeyboardInterrupt:
+            import numpy as np
+            with np.load({out!r} + ".parts.npz") as npz:
+                done = json.loads(str(npz["meta"]))["done"]
             print(json.dumps(dict(devices=len(jax.devices()), threads=len(threads),
+                                  started=sorted(counts), done=done,
                                   ckpts=sorted(f for f in os.listdir({str(tmp_path)!r})
                                                if ".ckpt" in f))))
     """)
@@ -321,7 +326,11 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
     assert proc.returncode == 0 and proc.stdout.strip(), proc.stderr[-3000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     assert info["devices"] == 2 and info["threads"] == 2
-    assert len(info["ckpts"]) == 2 and all(".ckpt.b" in f for f in info["ckpts"])
+    # every batch begun is either finished (in the parts file) or checkpointed;
+    # one that finished just as the interrupt came needs no checkpoint
+    ckpts = {int(f.rsplit(".b", 1)[1]) for f in info["ckpts"]}
+    assert all(".ckpt.b" in f for f in info["ckpts"]) and ckpts, info
+    assert set(info["started"]) == ckpts | set(info["done"]) and not ckpts & set(info["done"])
     assert not os.path.exists(out)
     resumed = run_sweep(load_sweep(str(toml)), out, resume=True, progress=False)
     assert resumed.workers == 2 and not any(".ckpt" in f for f in os.listdir(tmp_path))
@@ -369,7 +378,7 @@ def test_cli_refuses_before_compiling(tmp_path, capsys):
     assert main([str(bad), "--out", str(tmp_path / "r.h5")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "feed_rat" in err
-    assert main([TINY, "--out", str(tmp_path / "missing" / "r.h5")]) == 2
+    assert main([TINY, "--out", str(tmp_path / "missing" / "deeper" / "r.h5")]) == 2
     assert "out" in capsys.readouterr().err
     assert main([TINY, "--out", str(tmp_path / "r.h5"), "--resume"]) == 2
     assert "resume" in capsys.readouterr().err
