@@ -26,8 +26,9 @@ feed are per-point data; a point that has finished waits, frozen, for the others
 Files next to ``OUT``: ``OUT.parts.npz`` (the finished batches' results and
 the batch layout, rewritten atomically after each batch) and ``OUT.ckpt`` (the
 batch in progress, :mod:`jaxdem.checkpoint`, every ``checkpoint_seconds`` and
-on Ctrl-C / SIGTERM). ``resume=True`` continues from them bit for bit; both are
-removed once ``OUT`` is written. The result is the SPEC 5 layout with one row
+on Ctrl-C / SIGTERM; ``OUT.ckpt.bK`` for each batch in progress when several
+``workers`` integrate batches at once, one per device thread). ``resume=True``
+continues from them bit for bit; they are removed once ``OUT`` is written. The result is the SPEC 5 layout with one row
 per grid point in grid order; its ``config`` attribute is the sweep's TOML text.
 
 Reproducibility: a point's trajectory does not depend on the other points of
@@ -387,7 +388,7 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
         if sh.is_writer():
             _write_parts(ppath, meta, arrays)
 
-    run = _BatchRun(sweep, layout, meta, arrays, ppath, resume, on_chunk,
+    run = _BatchRun(sweep, layout, model, meta, arrays, ppath, resume, on_chunk,
                     _Progress(sweep, layout, stream) if progress and sh.is_writer() else None)
     todo = [k for k in range(len(layout.batches)) if k not in meta["done"]]
     try:
@@ -420,17 +421,16 @@ class _BatchRun:
     """Runs batches of a sweep (one at a time, or one per worker thread) and
     records their results; shared state is touched under ``lock``."""
 
-    def __init__(self, sweep, layout, meta, arrays, ppath, resume, on_chunk, bar):
+    def __init__(self, sweep, layout, model, meta, arrays, ppath, resume, on_chunk, bar):
+        """``model``: the grid's static model at the capacity the run has reached."""
         import threading
 
-        self.sweep, self.layout, self.meta, self.arrays = sweep, layout, meta, arrays
+        self.sweep, self.layout, self.model = sweep, layout, model
+        self.meta, self.arrays = meta, arrays
         self.ppath, self.resume, self.on_chunk, self.bar = ppath, resume, on_chunk, bar
         self.lock = threading.Lock()
         self.stop = threading.Event()
         self.last_state = None
-        from . import sharding as sh
-
-        self.model = sh.grid_model(sweep.scenes).with_capacity(*meta["capacity"])
 
     def batch(self, k: int, cpath: str, sharding, device):
         """Run batch ``k`` to the end and record it. ``device``: place it there
