@@ -39,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxdem.measure import measure  # noqa: E402
 from jaxdem.model import prepare_deposition  # noqa: E402
 from jaxdem.runner import Runner  # noqa: E402
 from jaxdem.sweep import batch_simulation, grid_model, load_sweep, run_sweep  # noqa: E402
@@ -106,6 +107,7 @@ def full(sweep, modes, keep=None):
             for s in sweep.scenes:
                 r = Runner.from_simulation(prepare_deposition(s), chunk_steps=sweep.chunk_steps)
                 r.run_deposition()
+                np.asarray(measure(r.model, r.params, r.state)["packing_fraction"])
                 run_s += r.wall_seconds
                 steps.append(int(r.steps[0]))
                 print(f"  one-by-one d={s.aspect_ratio:g} Bo={s.bond_number:g}: "
