@@ -25,6 +25,7 @@ import json
 import os
 import typing
 import warnings
+import zipfile
 from typing import Optional
 
 import numpy as np
@@ -150,17 +151,76 @@ def _model_from(fields: dict):
     return Model(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
-def _read_meta(path: str) -> dict:
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def _not_an_archive(path: str, what: str) -> Optional[str]:
+    """Why ``path`` cannot be an ``.npz`` archive, or None when it may be one."""
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if head.startswith(HDF5_SIGNATURE):
+        return f"it is an HDF5 file (a result file?), not a {what}"
+    if zipfile.is_zipfile(path):
+        return None
+    if head.startswith(b"PK"):
+        return "truncated or damaged (the archive's index is missing)"
+    return "not an .npz archive"
+
+
+def _newer(found, fmt: str) -> bool:
+    """``found`` names a later version of the format ``fmt`` (``name-N``)."""
+    stem, _, number = fmt.rpartition("-")
+    if not isinstance(found, str) or not found.startswith(stem + "-"):
+        return False
     try:
+        return int(found[len(stem) + 1:]) > int(number)
+    except ValueError:
+        return False
+
+
+def read_archive(path: str, fmt: str, what: str = "checkpoint", arrays: bool = False):
+    """``(meta, arrays)`` of an ``.npz`` file written by :func:`save` (or a sweep's
+    parts file): every failure is one :class:`ConfigError` line naming ``path``,
+    starting ``resume:``. ``arrays``: also read (and so CRC-check) every array,
+    else the second item is None.
+    """
+    def refuse(reason):
+        return ConfigError(f"resume: cannot read {what} {path}: {reason}")
+
+    if not os.path.exists(path):
+        raise ConfigError(f"resume: no {what} at {path}")
+    try:
+        problem = _not_an_archive(path, what)
+        if problem:
+            raise refuse(problem)
         with np.load(path, allow_pickle=False) as npz:
+            if "meta" not in npz.files:
+                raise refuse(f"no meta entry (not a {fmt} file)")
             meta = json.loads(str(npz["meta"]))
-    except FileNotFoundError:
-        raise ConfigError(f"resume: no checkpoint at {path}") from None
-    except Exception as exc:  # a zip or JSON error: not a usable checkpoint
-        raise ConfigError(f"resume: cannot read checkpoint {path}: {exc}") from None
-    if meta.get("format") != FORMAT:
-        raise ConfigError(f"resume: {path} is not a {FORMAT} file")
-    return meta
+            data = {k: npz[k] for k in npz.files if k != "meta"} if arrays else None
+    except ConfigError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise refuse(f"truncated or damaged ({first})") from None
+    found = meta.get("format") if isinstance(meta, dict) else None
+    if _newer(found, fmt):
+        raise ConfigError(f"resume: {path} is {found}, written by a newer jaxdem "
+                          f"({meta.get('jaxdem_version', '?')}); this one reads {fmt}: "
+                          "upgrade jaxdem")
+    if found != fmt:
+        raise ConfigError(f"resume: {path} is not a {fmt} file")
+    return meta, data
+
+
+def _read_meta(path: str) -> dict:
+    return read_archive(path, FORMAT)[0]
+
+
+def verify(path: str) -> None:
+    """Read every array of the checkpoint at ``path`` (no jax): a truncated or
+    damaged one raises one :class:`ConfigError` line before any work starts."""
+    read_archive(path, FORMAT, arrays=True)
 
 
 def read_header(path: str) -> Header:
@@ -208,8 +268,7 @@ def check_config(path: str, config) -> Header:
 def load(path: str, config=None) -> Checkpoint:
     """Load a checkpoint (checked against ``config`` when given) as jax arrays."""
     header = check_config(path, config) if config is not None else read_header(path)
-    with np.load(path, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files if k != "meta"}
+    arrays = read_archive(path, FORMAT, arrays=True)[1]
     if any(a.dtype == np.float64 for a in arrays.values()):
         import jax
 

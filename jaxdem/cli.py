@@ -5,9 +5,16 @@ deposition and writes FILE (HDF5, SPEC 5). Every :class:`~jaxdem.scene.Scene`
 field has an option (``--k-n``, ``--mu``, ``--dtype``, ...), ``--config
 scene.toml`` reads a scene (options override it), ``--resume`` continues from
 the checkpoint ``FILE.ckpt``. Bad input is refused before anything is compiled:
-one line on stderr naming the field, exit status 2, nothing written.
+one line on stderr naming the field, exit status 2, nothing written. That
+includes an output that cannot be written (:mod:`jaxdem.outputs`: a file is
+created and removed where each output goes) and an input file that is not a
+jaxdem result or checkpoint (:func:`jaxdem.io.check_result_file`,
+:func:`jaxdem.checkpoint.read_archive`). If the result cannot be written at the
+end anyway, the final state is kept in ``FILE.ckpt`` and ``--resume`` writes
+the result from it without stepping.
 
-Exit status: 0 done, 1 the run failed (blow-up, measurement error), 2 bad input,
+Exit status: 0 done, 1 the run failed (blow-up, measurement error, an output
+that could not be written at the end), 2 bad input,
 130 interrupted (a checkpoint is saved; continue with ``--resume``).
 """
 
@@ -24,6 +31,8 @@ import sys
 import time
 import types
 
+from . import outputs
+from .outputs import check_output_dir, check_output_file  # noqa: F401 (part of this API)
 from .scene import ConfigError, Scene, coerce_fields
 
 if sys.version_info >= (3, 11):
@@ -135,41 +144,6 @@ def scene_from_args(args) -> Scene:
     return Scene(**data)
 
 
-def check_output_file(path: str, option: str):
-    """Refuse a path that is a directory or cannot be written.
-
-    Its directory may be missing if its parent exists and is writable
-    (``results/run.h5`` in a fresh checkout): the writer creates it
-    (:func:`jaxdem.io.atomic_path`). A deeper missing path is refused as a likely
-    typo. Nothing is created here, so refused input leaves no trace.
-    """
-    if os.path.isdir(path):
-        raise ConfigError(f"{option}: {path} is a directory")
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        parent = os.path.dirname(directory)
-        if not (os.path.isdir(parent) and os.access(parent, os.W_OK | os.X_OK)):
-            raise ConfigError(f"{option}: directory {directory} does not exist")
-        return
-    if not os.access(directory, os.W_OK | os.X_OK):
-        raise ConfigError(f"{option}: directory {directory} is not writable")
-
-
-def check_output_dir(path: str, option: str):
-    """A writable directory, or one that can be created in a writable parent."""
-    if os.path.exists(path):
-        if not os.path.isdir(path):
-            raise ConfigError(f"{option}: {path} exists and is not a directory")
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise ConfigError(f"{option}: directory {path} is not writable")
-        return
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise ConfigError(f"{option}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"{option}: directory {parent} is not writable")
-
-
 def _optional_module(name: str):
     """The module, or None when it is not part of this installation."""
     if name in sys.modules:
@@ -229,17 +203,19 @@ def check_deposit(args):
     """Every check of a deposit command that needs no jax: (scene, checkpoint path,
     snapshot function or None, measure module or None). Raises ConfigError."""
     scene = scene_from_args(args)
-    check_output_file(args.out, "out")
-    snapshot = None
-    if args.snapshot:
-        check_output_file(args.snapshot, "snapshot")
-        snapshot = _snapshot_fn()
     from . import checkpoint
     from .model import box_geometry, check_precision
 
     ckpt_path = checkpoint.checkpoint_path(args.out)
+    check_output_file(args.out, "out")
+    check_output_file(ckpt_path, "out (its checkpoint)")
+    snapshot = None
+    if args.snapshot:
+        check_output_file(args.snapshot, "snapshot")
+        snapshot = _snapshot_fn()
     if args.resume:
         checkpoint.check_config(ckpt_path, scene)
+        checkpoint.verify(ckpt_path)
     check_precision(scene, box_geometry(scene)[1])
     measure = None if args.no_measure else _optional_module("jaxdem.measure")
     if measure is None and not args.no_measure:
@@ -266,6 +242,8 @@ def deposit(args) -> int:
     scene, ckpt_path, snapshot, measure = check_deposit(args)
 
     # ---- inputs are valid: from here on jax compiles and runs ----
+    import numpy as np
+
     from . import checkpoint, io
     from .errors import CapacityError, SimulationError
     from .model import prepare_deposition, time_step
@@ -274,13 +252,16 @@ def deposit(args) -> int:
     ts = time_step(scene)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
-    save = lambda runner: checkpoint.save(ckpt_path, runner, scene)  # noqa: E731
-    options = dict(chunk_steps=scene.chunk_steps, progress=record, checkpoint=save,
+    save = lambda runner, path=ckpt_path: checkpoint.save(path, runner, scene)  # noqa: E731
+    options = dict(chunk_steps=scene.chunk_steps, progress=record,
+                   checkpoint=outputs.tolerant(save, ckpt_path, "jaxdem deposit"),
                    checkpoint_seconds=scene.checkpoint_seconds,
                    hint=f"dt = {ts.dt:.3g} s, contact time {ts.contact_time:.3g} s")
     if args.resume:
         runner = checkpoint.restore(checkpoint.load(ckpt_path, scene), **options)
-        print(f"resuming from step {int(runner.steps.min())} ({ckpt_path})", file=sys.stderr)
+        done = bool(np.all(np.asarray(runner.state.feed.done)))
+        print(f"{'writing the result of the finished run' if done else 'resuming'} from step "
+              f"{int(runner.steps.min())} ({ckpt_path})", file=sys.stderr)
     else:
         runner = Runner.from_simulation(prepare_deposition(scene), **options)
 
@@ -292,13 +273,7 @@ def deposit(args) -> int:
         runner.run_deposition()
     except (KeyboardInterrupt, _Terminated):
         _end_bar(bar)
-        if last.runner is None:
-            print("jaxdem deposit: interrupted before the first chunk finished", file=sys.stderr)
-        else:
-            save(last.runner)  # the last chunk boundary: resumes bit for bit
-            print(f"jaxdem deposit: interrupted at step {int(last.runner.state.step.min())}; "
-                  f"checkpoint {ckpt_path}; continue with --resume", file=sys.stderr)
-        return 130
+        return _interrupted(save, last.runner, ckpt_path)
     except (SimulationError, CapacityError) as exc:
         _end_bar(bar)
         print(f"jaxdem deposit: {exc}", file=sys.stderr)
@@ -309,13 +284,14 @@ def deposit(args) -> int:
     _end_bar(bar)
 
     measurements = _measure(measure, runner) if measure is not None else None
-    io.write_run(args.out, runner, [scene], measurements=measurements)
-    if args.keep_checkpoint:
-        save(runner)
-    else:
-        checkpoint.maybe_remove(ckpt_path)
-    if snapshot is not None:
-        snapshot(args.out, args.snapshot)
+    try:
+        io.write_run(args.out, runner, [scene], measurements=measurements)
+    except Exception as exc:  # disk full, permissions changed: keep the final state
+        kept = outputs.keep_state(save, runner, ckpt_path)[1]
+        print(f"jaxdem deposit: {outputs.failed_write(args.out, exc, kept)}", file=sys.stderr)
+        return 1
+    status = 1 if measure is not None and measurements is None else 0
+    status = max(status, _after_result(args, save, runner, ckpt_path, snapshot))
 
     steps = int(runner.steps.max())
     verdict = ("relaxed" if bool(runner.state.feed.relaxed.all())
@@ -323,7 +299,50 @@ def deposit(args) -> int:
     print(f"{verdict} ({steps} steps, {steps * ts.dt:.4g} s simulated; wall time "
           f"{runner.wall_seconds:.1f} s integrating, {time.perf_counter() - t_start:.1f} s "
           f"this session); wrote {args.out}")
-    return 1 if measure is not None and measurements is None else 0
+    return status
+
+
+def _interrupted(save, boundary, ckpt_path: str) -> int:
+    """Ctrl-C / SIGTERM: checkpoint the last chunk boundary (resumes bit for bit); 130."""
+    if boundary is None:
+        print("jaxdem deposit: interrupted before the first chunk finished", file=sys.stderr)
+        return 130
+    step = int(boundary.state.step.min())
+    try:
+        save(boundary)
+    except OSError as exc:
+        print(f"jaxdem deposit: interrupted at step {step}; cannot write checkpoint {ckpt_path} "
+              f"({outputs.reason(exc)})", file=sys.stderr)
+        return 130
+    print(f"jaxdem deposit: interrupted at step {step}; checkpoint {ckpt_path}; continue with "
+          "--resume", file=sys.stderr)
+    return 130
+
+
+def _after_result(args, save, runner, ckpt_path: str, snapshot) -> int:
+    """With the result written: keep or remove the checkpoint, draw the snapshot.
+    1 (with a line on stderr) if either failed, else 0."""
+    from . import checkpoint
+
+    status = 0
+    if args.keep_checkpoint:
+        try:
+            save(runner)
+        except OSError as exc:
+            print(f"jaxdem deposit: wrote {args.out}, but cannot write the checkpoint "
+                  f"{ckpt_path} ({outputs.reason(exc)})", file=sys.stderr)
+            status = 1
+    else:
+        checkpoint.maybe_remove(ckpt_path)
+    if snapshot is not None:
+        try:
+            snapshot(args.out, args.snapshot)
+        except Exception as exc:
+            print(f"jaxdem deposit: wrote {args.out}, but cannot write the snapshot "
+                  f"{args.snapshot} ({outputs.reason(exc)}); draw it with jaxdem plot",
+                  file=sys.stderr)
+            status = 1
+    return status
 
 
 def _end_bar(bar):
@@ -336,14 +355,20 @@ def _end_bar(bar):
 
 
 def plot(args) -> int:
-    if not os.path.isfile(args.file) or not os.access(args.file, os.R_OK):
-        raise ConfigError(f"file: {args.file} is not a readable file")
+    from . import io
+
+    io.check_result_file(args.file)
     check_output_dir(args.out, "out")
     module = _optional_module("jaxdem.plot")
     if module is None:
         raise ConfigError("plot: jaxdem.plot is not available in this installation")
-    os.makedirs(args.out, exist_ok=True)
-    module.plot_file(args.file, args.out)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        module.plot_file(args.file, args.out)
+    except OSError as exc:  # the figures directory changed under us
+        where = exc.filename or args.out
+        print(f"jaxdem plot: cannot write {where} ({outputs.reason(exc)})", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -18,7 +18,8 @@ dataset                     shape        meaning [unit]
 ``steps``                   (B,)         steps integrated
 ==========================  ===========  ===============================================
 
-Root attributes: ``jaxdem_version``, ``config`` (the full scene or sweep as
+Root attributes: ``format_version`` (:data:`FORMAT_VERSION`; files without it
+are version 1), ``jaxdem_version``, ``config`` (the full scene or sweep as
 TOML text), the unit system (``units`` as one sentence, and ``length_unit``,
 ``time_unit``, ``mass_unit``, ``force_unit``, ``stress_unit``), ``dt`` [s],
 ``wall_seconds`` [s] (time spent integrating) and ``width`` (``w`` [m], the
@@ -29,6 +30,12 @@ Files are written to a temporary file in the target directory, flushed and
 fsynced, then renamed over the target (:func:`atomic_path`), so a crash never
 leaves a truncated result: the target is either absent, the old file or the
 complete new one.
+
+Reading: :func:`check_result_file` (cheap, structure only) and
+:func:`open_result` (everything) refuse a file that is missing, not HDF5,
+truncated, not a jaxdem result or from a newer format version with one
+:class:`ResultFileError` line naming the file; commands that read results
+(``plot``, ``report``, ``export``) call them before any work.
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ import h5py
 import numpy as np
 
 from .scene import ConfigError, Scene
+
+FORMAT_VERSION = 1  # the result layout; a reader refuses files of a later version
 
 UNITS = ("lengths in grain widths w (attribute width gives w in m), time in s, mass in kg, "
          "force in N, 2D stress in N/m, angles in rad")
@@ -185,9 +194,9 @@ def write_result(path: str, *, config, aspect, bond, position, angle, active, re
         if missing:
             warnings.warn(f"measure: SPEC 5 names missing from the result: {', '.join(missing)}",
                           RuntimeWarning, stacklevel=2)
-    attrs = {"jaxdem_version": _version(), "config": text, "units": UNITS, **UNIT_ATTRS,
-             "dt": _per_scene(dt, b, "dt"), "wall_seconds": float(wall_seconds),
-             "width": _per_scene(width, b, "width")}
+    attrs = {"format_version": FORMAT_VERSION, "jaxdem_version": _version(), "config": text,
+             "units": UNITS, **UNIT_ATTRS, "dt": _per_scene(dt, b, "dt"),
+             "wall_seconds": float(wall_seconds), "width": _per_scene(width, b, "width")}
 
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
@@ -225,16 +234,98 @@ def write_run(path: str, runner, scenes: Sequence[Scene], config=None,
         measurements=measurements)
 
 
+class ResultFileError(ConfigError):
+    """A file that cannot be read as a jaxdem result: one line naming the file."""
+
+
+def _open_error(path: str, exc: OSError) -> ResultFileError:
+    """What h5py's failure to open ``path`` means, as one line."""
+    text = str(exc)
+    reason = text[text.find("(") + 1:text.rfind(")")] if "(" in text else text
+    if "truncated" in text:
+        return ResultFileError(f"{path}: truncated HDF5 file (the write did not finish or the "
+                               f"copy is incomplete: {reason})")
+    return ResultFileError(f"{path}: cannot be opened as HDF5 ({reason})")
+
+
+def _check_layout(path: str, f) -> None:
+    """The jaxdem layout: the required datasets and a format version this reads."""
+    missing = [k for k in REQUIRED if not isinstance(f.get(k), h5py.Dataset)]
+    if missing:
+        raise ResultFileError(f"{path}: HDF5 but not a jaxdem result file (missing "
+                              f"{', '.join(missing)})")
+    raw = f.attrs.get("format_version", 1)
+    try:
+        version = int(raw)
+    except (TypeError, ValueError):
+        raise ResultFileError(f"{path}: format_version {raw!r} is not an integer") from None
+    if version > FORMAT_VERSION:
+        written = f.attrs.get("jaxdem_version", "?")
+        written = written.decode() if isinstance(written, bytes) else written
+        raise ResultFileError(
+            f"{path}: result format version {version} (written by jaxdem {written}); this "
+            f"jaxdem {_version()} reads version {FORMAT_VERSION} and older: upgrade jaxdem")
+
+
+@contextlib.contextmanager
+def _opened(path: str):
+    """``h5py.File(path, "r")`` whose failures are one-line :class:`ResultFileError`."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ResultFileError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ResultFileError(f"{path}: a directory, not a result file")
+    if not os.path.isfile(path) or not os.access(path, os.R_OK):
+        raise ResultFileError(f"{path}: not a readable file")
+    try:
+        is_hdf5 = h5py.is_hdf5(path)
+    except OSError as exc:
+        raise ResultFileError(f"{path}: cannot be read ({exc})") from None
+    if not is_hdf5:
+        raise ResultFileError(f"{path}: not an HDF5 file (no HDF5 signature)")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise _open_error(path, exc) from None
+    with f:
+        _check_layout(path, f)
+        yield f
+
+
+def check_result_file(path: str) -> None:
+    """Refuse, with one :class:`ResultFileError` line naming ``path``, a file that is
+    missing, not HDF5, truncated, not a jaxdem result or of a newer format version.
+
+    Reads the structure only (no dataset contents): cheap enough to call before
+    any work. :func:`open_result` also reads the data.
+    """
+    with _opened(path):
+        pass
+
+
+def open_result(path: str) -> dict:
+    """:func:`read_result` whose every failure, reading the data included, is one
+    :class:`ResultFileError` line naming ``path`` (for commands: exit status 2)."""
+    try:
+        return read_result(path)
+    except ResultFileError:
+        raise
+    except (OSError, KeyError, ValueError, RuntimeError) as exc:
+        raise ResultFileError(f"{path}: damaged result file ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
 def read_result(path: str) -> dict:
     """Read a result file into numpy arrays.
 
     Returns a dict keyed by the dataset paths (``"aspect"``, ``"state/position"``,
     ``"measure/order"``, ...), plus ``"attrs"`` (the root attributes), ``"config"``
     (the TOML text) and ``"scene"`` (the :class:`Scene` when the config is a single
-    scene, else None).
+    scene, else None). A file that is not a readable jaxdem result raises
+    :class:`ResultFileError` (a ValueError).
     """
     out: dict = {}
-    with h5py.File(path, "r") as f:
+    with _opened(path) as f:
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()]
@@ -243,9 +334,6 @@ def read_result(path: str) -> dict:
         attrs = {}
         for key, value in f.attrs.items():
             attrs[key] = value.decode() if isinstance(value, bytes) else value
-    missing = [k for k in REQUIRED if k not in out]
-    if missing:
-        raise ValueError(f"{path}: not a jaxdem result file (missing {', '.join(missing)})")
     out["attrs"] = attrs
     out["config"] = str(attrs.get("config", ""))
     try:

@@ -287,18 +287,9 @@ def _batch_config(sweep: Sweep, layout: Layout, k: int) -> str:
 
 def read_parts(path: str, sweep: Sweep):
     """(meta, arrays) of a parts file made for ``sweep``, or ConfigError."""
-    import numpy as np
+    from .checkpoint import read_archive
 
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            meta = json.loads(str(npz["meta"]))
-            arrays = {k: npz[k] for k in npz.files if k != "meta"}
-    except FileNotFoundError:
-        raise ConfigError(f"resume: no sweep checkpoint at {path}") from None
-    except Exception as exc:
-        raise ConfigError(f"resume: cannot read {path}: {exc}") from None
-    if meta.get("format") != PARTS_FORMAT:
-        raise ConfigError(f"resume: {path} is not a {PARTS_FORMAT} file")
+    meta, arrays = read_archive(path, PARTS_FORMAT, "sweep checkpoint", arrays=True)
     if meta.get("sweep_hash") != sweep_hash(sweep):
         raise ConfigError(f"resume: {path} was written for another sweep file")
     return meta, arrays
@@ -403,7 +394,7 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
 
     data = _assemble(arrays, layout)
     if sh.is_writer():
-        _write(out_path, sweep, data, meta["wall_seconds"])
+        _write_kept(out_path, ppath, sweep, data, meta["wall_seconds"])
         for k in range(len(layout.batches)):
             checkpoint.maybe_remove(f"{cpath}.b{k}")
         checkpoint.maybe_remove(cpath)
@@ -616,6 +607,19 @@ def _write(path: str, sweep: Sweep, data: dict, wall_seconds: float):
         width=[s.width for s in sweep.scenes], measurements=measurements)
 
 
+def _write_kept(path: str, ppath: str, sweep: Sweep, data: dict, wall_seconds: float):
+    """:func:`_write`; when it fails, :class:`~jaxdem.outputs.OutputError` saying
+    that every batch is kept in the parts file ``ppath``."""
+    from .outputs import OutputError, failed_write
+
+    try:
+        _write(path, sweep, data, wall_seconds)
+    except Exception as exc:  # disk full, permissions changed: the parts file has it all
+        raise OutputError(failed_write(
+            path, exc, f"every batch is kept in {ppath}: rerun the same "
+            "command with --resume to write the result without stepping")) from exc
+
+
 class _Progress:
     """One line over the whole grid: grains fed, points finished, speed, elapsed time."""
 
@@ -712,10 +716,13 @@ def _on_sigterm(signum, frame):
 def main(argv=None) -> int:
     """``jaxdem sweep FILE --out RESULT.h5 [--resume] [--max-batch B]``; the exit status.
 
-    0 done, 1 a point blew up, 2 bad input (one line naming the field, nothing
-    compiled), 130 interrupted (checkpoint saved; continue with --resume).
+    0 done, 1 a point blew up or an output could not be written (the finished
+    batches are kept: --resume), 2 bad input (one line naming the field or the
+    file, nothing compiled), 130 interrupted (checkpoint saved; continue with --resume).
     """
-    from .cli import UsageError, check_output_file
+    from .cli import UsageError
+    from .outputs import OutputError
+    from .sweep_checks import check_outputs, check_resume, write_failed_midway
 
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
@@ -725,9 +732,9 @@ def main(argv=None) -> int:
         if args.workers < -1:
             raise ConfigError(f"workers (--workers): must be >= 0, got {args.workers}")
         sweep = load_sweep(args.file)
-        check_output_file(args.out, "out")
+        check_outputs(args.out)
         if args.resume:
-            read_parts(parts_path(args.out), sweep)
+            check_resume(args.out, sweep)
     except (UsageError, ConfigError) as exc:
         print(f"jaxdem sweep: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
@@ -761,8 +768,11 @@ def main(argv=None) -> int:
         print(f"jaxdem sweep: interrupted; continue with --resume ({parts_path(args.out)})",
               file=sys.stderr)
         return 130
-    except (SweepError, CapacityError) as exc:
+    except (SweepError, CapacityError, OutputError) as exc:
         print(f"jaxdem sweep: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a parts file or checkpoint could not be written mid-run
+        print(write_failed_midway(args.out, exc), file=sys.stderr)
         return 1
     except ConfigError as exc:
         print(f"jaxdem sweep: error: {str(exc).splitlines()[0]}", file=sys.stderr)

@@ -108,6 +108,11 @@ def test_plot_checks_and_dispatches_lazily(tmp_path, capsys, monkeypatch):
     assert "none.h5" in capsys.readouterr().err
     result = tmp_path / "r.h5"
     result.write_bytes(b"")
+    assert cli.main(["plot", str(result), "--out", str(tmp_path / "figs")]) == 2
+    assert "not an HDF5 file" in capsys.readouterr().err
+    io.write_result(str(result), config="[scene]\n", aspect=[2.0], bond=[0.0],
+                    position=[[[0.0, 0.0]]], angle=[[0.0]], active=[[True]], relaxed=[True],
+                    steps=[1], dt=1e-5, wall_seconds=0.0, width=1e-3)
     calls = []
     fake = types.SimpleNamespace(plot_file=lambda path, out: calls.append((path, out)))
     monkeypatch.setitem(sys.modules, "jaxdem.plot", fake)

@@ -183,8 +183,17 @@ def run(args) -> Calibration:
     result = calibrate(exp, target, initial, args.tolerance, args.lr, args.max_iter,
                        fd_step=fd_step, bracket=bracket, stop=stop, progress=progress)
     sys.stderr.write("\n")
-    write_report(result, exp, args.out, extra)
+    try:
+        write_report(result, exp, args.out, extra)
+    except OSError as exc:  # keep the fit: it is printed on the error line
+        fit = {k: v for k, v in result.to_dict().items() if k != "history"}
+        raise ReportError(f"cannot write the report in {args.out} ({exc.strerror or exc}); the "
+                          f"fit: {json.dumps(fit, default=_json_default)}") from exc
     return result
+
+
+class ReportError(RuntimeError):
+    """The report could not be written; the message (one line) holds the fit."""
 
 
 def main(argv=None) -> int:
@@ -203,6 +212,9 @@ def main(argv=None) -> int:
         result = run(args)
     except (SimulationError, CapacityError, StaleNeighborListError) as exc:
         print(f"jaxdem calibrate {args.experiment}: failed: {exc}", file=sys.stderr)
+        return 1
+    except ReportError as exc:
+        print(f"jaxdem calibrate {args.experiment}: {exc}", file=sys.stderr)
         return 1
     print(f"{result.experiment}: {result.parameter} = {result.value:.6g} "
           f"{UNITS.get(result.parameter, '')} gives {result.observable:.6g} "
