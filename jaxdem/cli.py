@@ -296,10 +296,21 @@ def deposit(args) -> int:
     steps = int(runner.steps.max())
     verdict = ("relaxed" if bool(runner.state.feed.relaxed.all())
                else "NOT relaxed: step limit reached")
-    print(f"{verdict} ({steps} steps, {steps * ts.dt:.4g} s simulated; wall time "
+    st = runner.state
+    ke = float((st.kinetic_energy / _positive(st.feed.ke_reference)).max())
+    print(f"{verdict} ({steps} steps, {steps * ts.dt:.4g} s simulated; kinetic energy "
+          f"{ke:.1e} of its peak, largest net force {float(st.force_residual.max()):.1e} m g; "
+          "wall time "
           f"{runner.wall_seconds:.1f} s integrating, {time.perf_counter() - t_start:.1f} s "
           f"this session); wrote {args.out}")
     return status
+
+
+def _positive(x):
+    """``max(x, tiny)`` elementwise (a peak kinetic energy of 0 on an empty run)."""
+    import numpy as np
+
+    return np.maximum(np.asarray(x), 1e-300)
 
 
 def _interrupted(save, boundary, ckpt_path: str) -> int:

@@ -68,20 +68,49 @@ def tangential_force(spring, tangential_velocity, overlap, normal_force, m_eff,
     return jnp.where(touching, force, 0.0), jnp.where(touching, xi, 0.0)
 
 
-def cohesion_share(gap, live, weights, cohesion_range):
-    """Fraction of the pair's cohesive force carried by each slot.
+RAMP_FRACTION = 0.2  # the attraction falls linearly to zero over the last 20 % of d_c
+SOFTMIN_FRACTION = 0.25  # softness of the pair gap, in units of d_c
 
-    Cohesion ``F_c`` acts once per pair of bodies while the surface gap of a slot
-    is below ``d_c``; it is shared among the cohesive slots by their weights.
+
+def cohesion_fraction(gap, cohesion_range):
+    """Attraction ``f(G) = F / F_c`` of a pair at gap ``G`` [w]: 1 up to
+    ``(1 - RAMP_FRACTION) d_c`` (overlap included), linear to 0 at ``d_c``, 0 beyond."""
+    ramp = RAMP_FRACTION * cohesion_range
+    return jnp.clip((cohesion_range - gap) / ramp, 0.0, 1.0)
+
+
+def cohesion_potential(gap, cohesion_range):
+    """``U(G) / F_c`` [w], with ``f = -dU/dG / F_c``: 0 beyond ``d_c``.
+
+    The work of separation from contact (``G = 0``) is ``F_c d_c (1 - RAMP_FRACTION / 2)``.
+    """
+    ramp = RAMP_FRACTION * cohesion_range
+    inner = cohesion_range - ramp
+    in_ramp = -0.5 * jnp.square(jnp.clip(cohesion_range - gap, 0.0, ramp)) / ramp
+    return in_ramp - jnp.maximum(inner - gap, 0.0)
+
+
+def pair_gap(gaps, cohesion_range):
+    """One gap per pair from its slot gaps: a smooth minimum, and each slot's share.
+
+    ``G = -eps log sum_k exp(-g_k / eps)`` with ``eps = SOFTMIN_FRACTION d_c``.
+    ``G`` is a smooth function of the configuration (the four vertex-to-segment
+    distances are, dead slots included), so the pair potential ``F_c U(G)`` is
+    conservative; its force on slot ``k`` is ``F_c f(G) dG/dg_k`` with shares
+    ``dG/dg_k = softmax(-g / eps)_k`` summing to 1: cohesion acts once per pair,
+    at the closer contact points. ``G`` is at most the smallest ``g_k`` and at least
+    that minus ``eps log n`` for ``n`` equal gaps (tip-to-tip contacts, where two
+    slots see the same distance: their range is ``0.17 d_c`` longer).
 
     Args:
-        gap: surface gap ``-delta`` per slot [w], ``batch + (4,)``.
-        live, weights: slot liveness and weights from :mod:`jaxdem.geometry`.
+        gaps: slot gaps ``batch + (4,)`` [w]; masked slots hold a large finite value.
         cohesion_range: ``d_c`` [w].
     Returns:
-        Shares summing to 1 over a cohesive pair (0 elsewhere), ``batch + (4,)``.
+        ``(G batch [w], shares batch + (4,))``.
     """
-    cohesive = live & (gap < cohesion_range)
-    w = jnp.where(cohesive, weights, 0.0)
-    total = jnp.sum(w, axis=-1, keepdims=True)
-    return jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 0.0)
+    eps = SOFTMIN_FRACTION * cohesion_range
+    smallest = jnp.min(gaps, axis=-1, keepdims=True)
+    e = jnp.exp(-(gaps - smallest) / eps)
+    total = jnp.sum(e, axis=-1, keepdims=True)
+    gap = smallest[..., 0] - eps * jnp.log(total[..., 0])
+    return gap, e / total

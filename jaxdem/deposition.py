@@ -19,6 +19,7 @@ from .state import Feed, Model, Params, SimState
 
 _ROOM = 0.1  # [w] clearance required at insertion
 _SETTLED_SPEED = 0.5  # [sqrt(g w)] grains slower than this define the surface
+RELAX_FORCE = 1e-2  # relaxed: no grain's net force above this fraction of its weight
 
 
 def surface_height(params: Params, state: SimState):
@@ -109,8 +110,11 @@ def progress(params: Params, state: SimState) -> SimState:
     The reference is the largest mean kinetic energy seen so far: the value
     while grains rain onto the pile, the fall of the last ones included (a mean
     over the feeding steps alone would be dominated by the first, slow grains
-    when the feed is fast). Relaxed: fed, and the mean kinetic energy below
-    ``relax_threshold`` times that reference.
+    when the feed is fast). Relaxed means static: fed, every grain touching
+    something (the last one has landed), the mean kinetic energy below
+    ``relax_threshold`` times that reference, and no grain with a net force
+    above ``relax_force`` of its weight (``RELAX_FORCE``, or what float32 can
+    resolve: :func:`jaxdem.model.relax_force`).
     """
     feed = state.feed
     ke = state.kinetic_energy
@@ -118,7 +122,10 @@ def progress(params: Params, state: SimState) -> SimState:
     just_fed = (~feeding) & (feed.feed_end_step < 0)
     feed_end = jnp.where(just_fed, state.step, feed.feed_end_step)
     reference = jnp.maximum(feed.ke_reference, ke)
-    relaxed = (~feeding) & (ke < params.relax_threshold * reference)
+    g = state.grains
+    landed = jnp.all(~g.active | (state.touching > 0))
+    balanced = state.force_residual < params.relax_force
+    relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
     feed = feed.replace(ke_reference=reference, feed_end_step=feed_end,
                         relaxed=feed.relaxed | relaxed, done=feed.done | relaxed | out_of_time)

@@ -7,11 +7,11 @@ NON_FINITE = 1
 DEEP_OVERLAP = 2
 CROSSING = 3
 
-MAX_OVERLAP = 0.1  # [w]: a blow-up once any overlap exceeds this
+MAX_OVERLAP = 0.1  # [w]: a blow-up once any overlap exceeds this (or twice the expected one)
 
 _WHAT = {
     NON_FINITE: "position or velocity became non-finite (NaN or inf)",
-    DEEP_OVERLAP: "overlap {value:.4g} w exceeds the limit of 0.1 w",
+    DEEP_OVERLAP: "overlap {value:.4g} w exceeds the limit (0.1 w, or twice the deepest overlap the scene expects)",
     CROSSING: "core segments of two grains cross (interpenetration)",
 }
 

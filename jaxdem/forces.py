@@ -5,24 +5,46 @@ the whole system.
 Layout is structure of arrays: neighbour pairs are ``(N, K)`` arrays of
 coordinates gathered from the list, each with 4 contact slots, so ``(N, K, 4)``.
 Walls are list entries like grains (infinite mass, zero velocity). The list is
-full (each pair in both rows), so the force on grain i is a sum over its own
-row and no scatter is needed.
+a half list: a grain pair ``(i, j)`` sits once, in row ``i < j``, with one
+record of contact history. Its force is computed once and applied as ``+F`` on
+``i`` and ``-F`` on ``j`` at the same contact point, so momentum and angular
+momentum are conserved to round-off whatever the contact's slots do.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 
-from .contact import cohesion_share, hertz_normal_force, tangential_force
-from .geometry import Body, pair_weights, segments_cross, slot_geometry
+from .contact import (cohesion_fraction, cohesion_potential, hertz_normal_force, pair_gap,
+                      tangential_force)
+from .geometry import N_SLOTS, Body, pair_weights, segments_cross, slot_geometry
 from .neighbors import all_bodies
 from .state import Contacts, Grains, Model, Params
 
+_FAR_GAP = 1e3  # [w] gap given to masked slots (finite: no inf - inf in the pair gap)
+
+
+class CohesionTerms(NamedTuple):
+    """What the conservative cohesion switch needs per list entry, shape ``(N, M)``."""
+
+    energy: jnp.ndarray  # cohesive potential energy of the pair [kg w^2/s^2] (<= 0)
+    force: jnp.ndarray  # F_c of the pair [kg w/s^2], 0 where not cohesive
+    load: jnp.ndarray  # (N, M, 4): cohesive force on i (x, y), torque on i, torque on j
+    nx: jnp.ndarray  # normal (j towards i) of the slot with the largest share
+    ny: jnp.ndarray
+    px: jnp.ndarray  # its contact point [w]
+    py: jnp.ndarray
+
 
 class ContactForces(NamedTuple):
-    """Force on grain i at each contact slot, shape ``(N, M, 4)`` (M = K or n_w)."""
+    """Force on grain i (the row's grain) at each contact slot, shape ``(N, M, 4)``.
+
+    The partner feels ``-F`` at the same point. ``partner`` is the partner's grain
+    index (``N`` for walls and empty entries: nothing is applied to them);
+    ``mirror`` lists for each grain the flat entries ``i * M + m`` naming it.
+    """
 
     fx: jnp.ndarray  # force on i [kg w/s^2]
     fy: jnp.ndarray
@@ -32,6 +54,9 @@ class ContactForces(NamedTuple):
     overlap: jnp.ndarray  # [w], -inf where the slot is not live
     spring: jnp.ndarray  # updated tangential spring [w]
     crossing: jnp.ndarray  # (N, M) bool: core segments intersect
+    partner: jnp.ndarray  # (N, M) int32 grain index of the partner, N for walls / empty
+    mirror: jnp.ndarray  # (N, M) int32 flat entries naming the grain, N M where empty
+    cohesion: Optional[CohesionTerms] = None  # None when the model has no cohesion
 
 
 class SystemForces(NamedTuple):
@@ -41,8 +66,63 @@ class SystemForces(NamedTuple):
     contacts: ContactForces  # per list entry and slot, (N, K, 4)
 
 
+def _inherit_springs(spring, touching, g, lobe_length):
+    """A slot that starts touching takes the spring of the slot it replaces.
+
+    As a rod slides along a rod through the aligned position, or a vertex-vertex
+    contact becomes vertex-edge, the contact passes from a vertex of one body
+    (slot 0/1) to a vertex of the other (slot 2/3) at the same point. A slot
+    with no history that touches now inherits the spring of the nearest slot of
+    the other group that has one, if their contact points lie within
+    ``lobe_length / 2`` (the same overlap lobe).
+    """
+    limit2 = 0.25 * lobe_length * lobe_length
+    # squared distances of the four cross pairs (k in 0, 1 against m in 2, 3)
+    d2 = {(k, m): (g.px[..., k] - g.px[..., m]) ** 2 + (g.py[..., k] - g.py[..., m]) ** 2
+          for k in (0, 1) for m in (2, 3)}
+    out = []
+    for k in range(N_SLOTS):
+        others = (2, 3) if k < 2 else (0, 1)
+        best, best_d2 = spring[..., k], jnp.full_like(spring[..., k], jnp.inf)
+        for m in others:
+            dist2 = d2[(k, m) if k < 2 else (m, k)]
+            take = (spring[..., m] != 0) & (dist2 < limit2) & (dist2 < best_d2)
+            best = jnp.where(take, spring[..., m], best)
+            best_d2 = jnp.where(take, dist2, best_d2)
+        fresh = (spring[..., k] == 0) & touching[..., k]
+        out.append(jnp.where(fresh, best, spring[..., k]))
+    return jnp.stack(out, axis=-1)
+
+
+def _cohesion(model: Model, params: Params, g, valid, live, weights, bi: Body, bj: Body,
+              cohesion_force):
+    """Cohesive pull per slot ``batch + (4,)`` and the pair's potential energy ``batch``.
+
+    ``"pair"``: ``F_c U(G)`` with ``G`` the smooth minimum of the four
+    vertex-to-segment gaps (dead slots included, so ``G`` is smooth), pulled at
+    the closest points (:func:`jaxdem.contact.pair_gap`). ``"contact"``: each live
+    slot ``k`` its own ``F_c w_k U(g_k)`` (``w_k`` the weights that count
+    coincident slots once), so a rod lying on a rod is held at both ends.
+    """
+    d_c = params.cohesion_range
+    f_c = cohesion_force[..., None]
+    if model.cohesion_sharing == "contact":
+        gaps = jnp.where(live, -g.overlap, _FAR_GAP)
+        pull = f_c * weights * cohesion_fraction(gaps, d_c)
+        energy = jnp.sum(f_c * weights * cohesion_potential(gaps, d_c), axis=-1)
+        return pull, energy
+    shape = valid.shape
+    rod_i = jnp.broadcast_to(bi.a > 0, shape)
+    rod_j = jnp.broadcast_to(bj.a > 0, shape)
+    every = jnp.ones(shape, bool)
+    use = valid[..., None] & jnp.stack([every, rod_i, every, rod_j], -1)
+    gap, share = pair_gap(jnp.where(use, -g.overlap, _FAR_GAP), d_c)
+    pull = share * f_c * cohesion_fraction(gap, d_c)[..., None]
+    return pull, cohesion_force * cohesion_potential(gap, d_c)
+
+
 def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff,
-                 cohesion_force, spring, valid):
+                 cohesion_force, spring, valid, partner, mirror):
     """Forces on i from body j at the four slots (broadcast over the batch shape).
 
     ``vi``/``vj`` are ``(vx, vy, omega)`` tuples of the two bodies; ``m_eff`` the
@@ -65,24 +145,34 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     m = ex(m_eff)
     gamma_n = params.gamma_n if model.damping else 0.0
     overlap = jnp.where(live, g.overlap, -jnp.inf)
+    touching = overlap > 0
     f_n = hertz_normal_force(overlap, v_n, m, params.k_n, gamma_n)
     if model.friction:
         gamma_t = params.gamma_t if model.damping else 0.0
+        spring = _inherit_springs(spring, touching, g, bi.r + bj.r)
         f_t, spring = tangential_force(spring, v_t, overlap, f_n, m, params.k_t, gamma_t,
                                        params.mu, params.dt)
     else:
         f_t = jnp.zeros_like(f_n)
     f_n = f_n * weights
     f_t = f_t * weights
-    touching = overlap > 0
+    terms = None
     if model.cohesion:
-        share = cohesion_share(-overlap, live, weights, params.cohesion_range)
-        f_n = f_n - share * ex(cohesion_force)
-        touching = touching | (share > 0)
+        pull, energy = _cohesion(model, params, g, valid, live, weights, bi, bj, cohesion_force)
+        f_n = f_n - pull
+        touching = touching | (pull > 0)
+        top = jnp.argmax(pull, axis=-1)[..., None]
+        pick = lambda a: jnp.take_along_axis(a, top, axis=-1)[..., 0]  # noqa: E731
+        cx, cy = -pull * g.nx, -pull * g.ny
+        load = jnp.stack([jnp.sum(cx, -1), jnp.sum(cy, -1), jnp.sum(lix * cy - liy * cx, -1),
+                          -jnp.sum(ljx * cy - ljy * cx, -1)], -1)
+        terms = CohesionTerms(energy, cohesion_force, load, pick(g.nx), pick(g.ny), pick(g.px),
+                              pick(g.py))
     fx = f_n * g.nx - f_t * g.ny
     fy = f_n * g.ny + f_t * g.nx
     crossing = segments_cross(bi, bj) & valid
-    return ContactForces(fx, fy, g.px, g.py, touching, overlap, spring, crossing)
+    return ContactForces(fx, fy, g.px, g.py, touching, overlap, spring, crossing, partner,
+                         mirror, terms)
 
 
 def _body_arrays(model: Model, params: Params, grains: Grains):
@@ -100,7 +190,7 @@ def _body_arrays(model: Model, params: Params, grains: Grains):
     return bodies, vel, inv_mass, mass, cohesive
 
 
-def _forces_against(model: Model, params: Params, grains: Grains, other, spring):
+def _forces_against(model: Model, params: Params, grains: Grains, other, spring, mirror=None):
     """Slot forces on every grain from the bodies ``other`` (N, M) indexes (walls included)."""
     n = model.n_slots
     empty = n + model.n_walls
@@ -114,19 +204,26 @@ def _forces_against(model: Model, params: Params, grains: Grains, other, spring)
     m_eff = 1.0 / (inv_mass[:n, None] + inv_mass[j])
     # F_c = Bo_g g m with m the lighter body's mass (the grain's, against a wall)
     f_c = params.cohesion_acceleration * jnp.minimum(mass[:n, None], mass[j]) * cohesive[j]
-    return _slot_forces(model, params, bi, bj, vi, vj, m_eff, f_c, spring, valid)
+    f_c = jnp.where(valid, f_c, 0.0)
+    partner = jnp.where(valid & (other < n), other, n).astype(jnp.int32)
+    if mirror is None:  # no grain partners (walls)
+        mirror = jnp.full(other.shape, other.size, jnp.int32)
+    return _slot_forces(model, params, bi, bj, vi, vj, m_eff, f_c, spring, valid, partner,
+                        mirror)
 
 
 def list_forces(model: Model, params: Params, grains: Grains, contacts: Contacts) -> ContactForces:
     """Slot forces over the neighbour list (grains and walls), ``(N, K, 4)``."""
-    return _forces_against(model, params, grains, contacts.neighbors, contacts.pair_spring)
+    return _forces_against(model, params, grains, contacts.neighbors, contacts.pair_spring,
+                           contacts.mirror)
 
 
 def contact_forces(model: Model, params: Params, grains: Grains, contacts: Contacts):
     """Per-slot forces split into grain pairs ``(N, K, 4)`` and walls ``(N, n_w, 4)``.
 
     For measurements: the same physics as :func:`list_forces` (the springs of wall
-    contacts are read from the list), with wall slots zeroed in ``pair`` and
+    contacts are read from the list), with wall slots zeroed in ``pair`` (each
+    grain pair once, in the row of its lower index: see :func:`on_grains`) and
     every wall listed densely in ``wall`` (wall ``w`` at index ``w``).
     """
     n, nw = model.n_slots, model.n_walls
@@ -143,21 +240,54 @@ def contact_forces(model: Model, params: Params, grains: Grains, contacts: Conta
     return pair, wall
 
 
-def _moment(c: ContactForces, x, y):
-    lx, ly = c.px - x[:, None, None], c.py - y[:, None, None]
-    return jnp.sum(lx * c.fy - ly * c.fx, axis=(1, 2))
+def gather_mirrored(mirror, mirrored):
+    """``sum`` over the entries naming each grain of ``mirrored`` (N, M, ...), (N, ...)."""
+    flat = mirrored.reshape((-1,) + mirrored.shape[2:])
+    flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
+    return jnp.sum(flat[mirror], axis=1)
+
+
+def on_grains(c: ContactForces, own, mirrored):
+    """Per-grain sums of an entry quantity: ``own`` (N, M) to the row's grain,
+    ``mirrored`` (N, M) to the partner (none for walls and empty entries), (N,)."""
+    return jnp.sum(own, axis=1) + gather_mirrored(c.mirror, mirrored)
+
+
+def moments(c: ContactForces, position):
+    """``(M_i, M_partner)``: ``sum_s l_a F_b`` of each entry for the row's grain and for
+    the partner (force ``-F`` on it), each ``(N, M, 2, 2)`` (``l`` from the centre)."""
+    n = position.shape[0]
+    j = jnp.minimum(c.partner, n - 1)
+    out = []
+    for x, y, sign in ((position[:, 0, None, None], position[:, 1, None, None], 1.0),
+                       (position[j, 0][..., None], position[j, 1][..., None], -1.0)):
+        lx, ly = c.px - x, c.py - y
+        fx = sign * jnp.where(c.touching, c.fx, 0.0)
+        fy = sign * jnp.where(c.touching, c.fy, 0.0)
+        m = jnp.stack([jnp.stack([lx * fx, lx * fy], -1), jnp.stack([ly * fx, ly * fy], -1)], -2)
+        out.append(jnp.sum(m, axis=2))
+    return out[0], out[1]
 
 
 def system_forces(model: Model, params: Params, grains: Grains, contacts: Contacts) -> SystemForces:
     """Total force (gravity included) and torque on every slot; zero where inactive."""
     c = list_forces(model, params, grains, contacts)
-    fx = jnp.sum(c.fx, axis=(1, 2))
-    fy = jnp.sum(c.fy, axis=(1, 2))
+    pos = grains.position
+    fx_e, fy_e = jnp.sum(c.fx, axis=2), jnp.sum(c.fy, axis=2)  # (N, K) on the row's grain
+    lx, ly = c.px - pos[:, 0, None, None], c.py - pos[:, 1, None, None]
+    torque_i = jnp.sum(lx * c.fy - ly * c.fx, axis=2)
+    j = jnp.minimum(c.partner, model.n_slots - 1)
+    ljx, ljy = c.px - pos[j, 0][..., None], c.py - pos[j, 1][..., None]
+    torque_j = -jnp.sum(ljx * c.fy - ljy * c.fx, axis=2)
+    touch = jnp.any(c.touching, axis=-1).astype(fx_e.dtype)
+    # the partner's share in one gather: -F, its torque, and the contact count
+    mirrored = gather_mirrored(c.mirror, jnp.stack([-fx_e, -fy_e, torque_j, touch], -1))
+    own = jnp.sum(jnp.stack([fx_e, fy_e, torque_i, touch], -1), axis=1)
+    fx, fy, torque, touching = (own + mirrored).T
     if model.gravity:
         fy = fy - grains.mass * params.gravity
-    torque = _moment(c, grains.position[:, 0], grains.position[:, 1])
     active = grains.active
     force = jnp.where(active[:, None], jnp.stack([fx, fy], axis=-1), 0.0)
     torque = jnp.where(active, torque, 0.0)
-    touching = jnp.sum(jnp.any(c.touching, axis=-1), axis=1).astype(jnp.int32)
-    return SystemForces(force, torque, jnp.where(active, touching, 0), c)
+    touching = jnp.where(active, jnp.round(touching), 0).astype(jnp.int32)
+    return SystemForces(force, torque, touching, c)

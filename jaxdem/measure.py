@@ -28,7 +28,8 @@ coordination_hist          (B, nc)      fraction of grains with 0 .. nc-1 contac
 load_balance               (B,)         (bottom load + side-wall friction) / weight
 bottom_load_fraction       (B,)         bottom load / weight
 wall_friction_fraction     (B,)         side-wall vertical force / weight
-max_force_residual         (B,)         max over grains of ``|F_net| / (m g)``
+force_residual             (B,)         max over grains of ``|F_net| / (m g)`` (relaxed: < 1e-2)
+kinetic_energy_ratio       (B,)         mean kinetic energy / its largest value (relaxed: < threshold)
 max_torque_residual        (B,)         max of ``|T| / (m g L / 2)``, ``T = -A (s_xy - s_yx)``
 stress_asymmetry           (B,)         ``sum A |s_xy - s_yx| / sum A |sigma|_F``
 surface_height             (B,)         mean free-surface height [w]
@@ -114,7 +115,8 @@ def measure_scene(model: Model, params: Params, state: SimState, n_along: int,
         load_balance=(balance.bottom_load + balance.side_friction) / weight,
         bottom_load_fraction=balance.bottom_load / weight,
         wall_friction_fraction=balance.side_friction / weight,
-        max_force_residual=jnp.max(balance.force_residual),
+        force_residual=jnp.max(balance.force_residual),
+        kinetic_energy_ratio=state.kinetic_energy / jnp.maximum(state.feed.ke_reference, 1e-300),
         max_torque_residual=jnp.max(balance.torque_residual),
         stress_asymmetry=jnp.where(norm_sum > 0, jnp.sum(area * asym)
                                    / jnp.where(norm_sum > 0, norm_sum, 1.0), jnp.nan),

@@ -5,17 +5,14 @@ Hence forces are in ``kg w / s^2`` (``w`` newtons), Hertz stiffness becomes
 ``k_n sqrt(w)``, gravity ``g / w`` widths per second squared. 2D stresses in
 ``kg / s^2`` are the same number in SI (N/m), whatever ``w`` is.
 
-The time step follows SPEC 3 with one correction: a contact at a rod's tip
-also turns the rod, so the effective mass of a contact is the reduced mass
-``1 / (1/m + a^2/I)`` of each body, not ``m`` (for d = 10 it is 0.29 m).
+The scene's derived scales (grain constants, box geometry, time step, what
+float32 resolves) live in :mod:`jaxdem.scales` and are re-exported here.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import warnings
 from typing import NamedTuple, Sequence
 
 import jax
@@ -24,8 +21,12 @@ import numpy as np
 
 from . import integrators
 from .deposition import empty_feed
+from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .neighbors import build, empty_contacts
+from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
+                     dynamic_overlap, float32_spacing, grain_constants, relax_force,
+                     resting_overlap, time_step, warn_unstable)
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
 from .state import Grains, Model, Params, SimState
@@ -49,63 +50,11 @@ class Simulation(NamedTuple):
     state: SimState
 
 
-class TimeStep(NamedTuple):
-    contact_time: float  # t_c [s]
-    impact_duration: float  # Hertz collision at the largest impact speed [s]
-    oscillation_period: float  # at the largest expected overlap [s]
-    dt: float  # chosen step [s]
-    stable_dt: float  # above this a step is refused as unstable (warned) [s]
-    impact_speed: float  # [m/s]
-    max_overlap: float  # largest expected overlap [w]
-
-
 def dtype_of(scene: Scene):
     if scene.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
         return jnp.float64
     return jnp.float32
-
-
-def grain_constants(scene: Scene):
-    """Mass [kg], inertia [kg w^2], reduced tip mass [kg] of one grain."""
-    a, r = scene.half_length, scene.radius
-    density_w = scene.density * scene.width**2  # kg per w^2
-    mass = density_w * stadium_area(a, r)
-    inertia = stadium_inertia(a, r, density_w)
-    reduced = 1.0 / (1.0 / mass + a * a / inertia)
-    return mass, inertia, reduced
-
-
-def box_geometry(scene: Scene):
-    """Insertion height and grid top [w] for the scene's deposition protocol."""
-    phi = 0.25 if scene.bond_number > 0 else 0.45
-    pile = scene.n_grains * scene.grain_area / (scene.box_width * phi)
-    if scene.insertion == "surface":
-        band = scene.drop_height
-        top = pile + scene.drop_height + scene.aspect_ratio + 2.0
-    else:
-        band = scene.box_height if scene.box_height > 0 else pile + scene.aspect_ratio + 4.0
-        top = band + scene.aspect_ratio + 2.0
-    return band, top
-
-
-def time_step(scene: Scene) -> TimeStep:
-    """Contact time and default ``dt`` (SPEC 3, with rotation in the effective mass)."""
-    w, g = scene.width, scene.gravity
-    k = scene.k_n * math.sqrt(w)
-    mass, _, reduced = grain_constants(scene)
-    m_pair = 0.5 * reduced
-    band, top = box_geometry(scene)
-    fall = scene.drop_height if scene.insertion == "surface" else band
-    v = math.sqrt(2.0 * (g / w) * fall) + math.sqrt(2.0) * scene.insert_speed / w  # w/s
-    impact = 2.94 * (1.25 * m_pair / k) ** 0.4 * v**-0.2
-    d_impact = (1.25 * m_pair * v * v / k) ** 0.4
-    d_rest = ((scene.bond_number + 1.0) * mass * (g / w) / k) ** (2.0 / 3.0)
-    d_max = max(d_impact, d_rest)
-    period = 2.0 * math.pi * math.sqrt(m_pair / (1.5 * k * math.sqrt(d_max)))
-    t_c = min(impact, period)
-    dt = scene.dt if scene.dt > 0 else t_c / scene.dt_fraction
-    return TimeStep(t_c, impact, period, dt, t_c / 10.0, v * w, d_max)
 
 
 def default_capacity(scene: Scene) -> int:
@@ -115,44 +64,6 @@ def default_capacity(scene: Scene) -> int:
 
 def _cell_capacity(cell, area):
     return int(math.ceil(1.5 * cell * cell / area)) + 4
-
-
-def float32_spacing(top: float) -> float:
-    """Distance between neighbouring float32 numbers near ``top`` [w]."""
-    return 2.0 ** (math.floor(math.log2(max(top, 1.0))) - 23)
-
-
-def resting_overlap(scene: Scene) -> float:
-    """Overlap under one grain's weight, ``(m g / k_n)^(2/3)`` [w]."""
-    mass, _, _ = grain_constants(scene)
-    return (mass * (scene.gravity / scene.width) / (scene.k_n * math.sqrt(scene.width))) ** (2 / 3)
-
-
-def check_precision(scene: Scene, top: float):
-    """float32 must resolve overlaps and the cohesion range at the top of the box.
-
-    Refuses (``ConfigError``) a float32 scene whose coordinate spacing at the top
-    of the box exceeds a quarter of the cohesion range, or 1e-4 w. Warns when the
-    spacing exceeds a twentieth of the resting overlap under one grain's weight:
-    the packing geometry is then fine, but the static contact forces (stresses,
-    force balance) are not resolved.
-    """
-    if scene.dtype != "float32":
-        return
-    spacing = float32_spacing(top)
-    need = scene.cohesion_range / 4.0 if scene.bond_number > 0 else 1e-4
-    if spacing > need:
-        raise ConfigError(
-            f"dtype: float32 spacing {spacing:.2g} w at height {top:.0f} w cannot resolve "
-            f"{'the cohesion range' if scene.bond_number > 0 else 'overlaps'} "
-            f"({need:.2g} w); use dtype = \"float64\"")
-    rest = resting_overlap(scene)
-    if spacing > rest / 20.0:
-        warnings.warn(
-            f"dtype: float32 spacing {spacing:.2g} w at height {top:.0f} w is above 1/20 of the "
-            f"resting overlap {rest:.2g} w: positions and packing are resolved, contact forces "
-            "and stresses are not; use dtype = \"float64\" for stress measurements",
-            RuntimeWarning, stacklevel=3)
 
 
 def box_walls(scene: Scene, top: float) -> list:
@@ -191,6 +102,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         cohesion_acceleration=f(scene.bond_number * scene.gravity / w),
         cohesion_range=f(scene.cohesion_range), gravity=f(scene.gravity / w), dt=f(dt),
         skin=f(scene.skin), cell_size=f(cell_size),
+        overlap_limit=f(max(MAX_OVERLAP, 2.0 * time_step(scene).max_overlap)),
         wall_x=f(centre[:, 0]), wall_y=f(centre[:, 1]), wall_ux=f(unit[:, 0]), wall_uy=f(unit[:, 1]),
         wall_a=f(0.5 * length), wall_r=f([wl.radius for wl in walls]),
         wall_cohesion=f([1.0 if wl.cohesive else 0.0 for wl in walls]),
@@ -198,6 +110,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         grain_inertia=f(inertia), box_width=f(scene.box_width), insert_height=f(band),
         feed_interval=jnp.asarray(interval, jnp.int32), insert_speed=f(scene.insert_speed / w),
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
+        relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
     )
 
@@ -220,6 +133,7 @@ def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
         step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),
         touching=jnp.zeros((model.n_slots,), jnp.int32),
+        force_residual=jnp.asarray(jnp.inf, dtype),
         error=jnp.array(0, jnp.int32), error_step=jnp.array(-1, jnp.int32),
         error_grain=jnp.array(-1, jnp.int32), error_value=jnp.asarray(0.0, dtype),
     )
@@ -232,19 +146,11 @@ def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gr
         n_slots=n_slots, capacity=default_capacity(scene),
         cell_capacity=_cell_capacity(cell_size, scene.grain_area), grid_shape=(nx, ny),
         n_walls=n_walls, integrator=scene.integrator, cohesion=scene.bond_number > 0,
+        cohesion_sharing=scene.cohesion_sharing,
         friction=scene.mu > 0 and scene.kt_over_kn > 0,
         damping=scene.gamma_t > 0 and scene.gamma_n_over_gamma_t > 0,
         gravity=gravity and scene.gravity > 0, deposition=deposition, insertion=scene.insertion,
     )
-
-
-def warn_unstable(scene: Scene, ts: TimeStep, dt: float = 0.0):
-    """Warn when the time step (``dt`` if given, else ``Scene.dt``) exceeds the stable limit."""
-    dt = dt or scene.dt
-    if dt > 0 and dt > ts.stable_dt:
-        warnings.warn(
-            f"dt: {dt:.3g} s is above the stable limit {ts.stable_dt:.3g} s "
-            f"(contact time {ts.contact_time:.3g} s / 10)", RuntimeWarning, stacklevel=3)
 
 
 def prepare_deposition(scene: Scene) -> Simulation:
@@ -270,7 +176,7 @@ def _deposition_state(scene: Scene, model: Model, params: Params) -> Simulation:
     return Simulation(model, params, _initial_state(model, grains, scene.seed, dtype))
 
 
-STATIC_FIELDS = ("integrator", "dtype", "insertion")
+STATIC_FIELDS = ("integrator", "dtype", "insertion", "cohesion_sharing")
 
 
 def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:

@@ -1,7 +1,7 @@
 """Fixed-capacity Verlet neighbour lists built from a cell grid.
 
-A pair ``(i, j)`` is listed (in both rows: the list is full, so forces need no
-scatter) when the distance between the two core segments is below
+A grain pair ``(i, j)`` is listed once, in row ``i < j`` (a half list: the
+force is computed once and applied to both, :mod:`jaxdem.forces`), when the distance between the two core segments is below
 ``R_i + R_j + skin``. Walls are bodies ``N .. N + n_w - 1`` of the same list, so
 a grain pays for a wall only while it is near it; empty entries hold the
 sentinel ``N + n_w``. The list stays valid while every core endpoint has moved
@@ -60,7 +60,10 @@ def empty_contacts(model: Model, dtype) -> Contacts:
     n, k = model.n_slots, model.capacity
     return Contacts(
         neighbors=jnp.full((n, k), sentinel(model), jnp.int32),
+        mirror=jnp.full((n, k), n * k, jnp.int32),
         pair_spring=jnp.zeros((n, k, N_SLOTS), dtype),
+        pair_energy=jnp.full((n, k), jnp.nan, dtype),
+        pair_load=jnp.zeros((n, k, 4), dtype),
         reference_ends=jnp.full((n, 4), _FAR, dtype),
         overflow=jnp.array(False),
         max_neighbors=jnp.array(0, jnp.int32),
@@ -94,6 +97,29 @@ def _cell_table(model: Model, cell_id, n_cells):
     return table, jnp.max(counts[:n_cells])
 
 
+def mirror_table(model: Model, neighbors):
+    """For each grain ``j`` the flat entries ``i * K + k`` of the rows that list it.
+
+    The half list holds each pair in the row of its lower index; the partner's
+    share of the pair's force is gathered through this table (no scatter: the
+    sums are in a fixed order, the same in every batch and sharding). Returns
+    ``(mirror (N, K) int32, N K where empty; largest count)``.
+    """
+    n, k = model.n_slots, model.capacity
+    target = neighbors.reshape(-1)
+    target = jnp.where(target < n, target, n)  # walls and empty entries: no partner
+    order = jnp.argsort(target, stable=True)
+    sorted_target = target[order]
+    first = jnp.searchsorted(sorted_target, jnp.arange(n + 1), side="left")
+    rank = jnp.arange(n * k) - first[sorted_target]
+    rows = jnp.where(sorted_target < n, sorted_target, n)
+    cols = jnp.where((rank < k) & (sorted_target < n), rank, k)
+    mirror = jnp.full((n + 1, k + 1), n * k, jnp.int32)
+    mirror = mirror.at[rows, cols].set(order.astype(jnp.int32), mode="drop")[:n, :k]
+    counts = first[1:] - first[:-1]
+    return mirror, jnp.max(counts[:n])
+
+
 def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contacts:
     """Rebuild the list from the grid and carry springs over by neighbour identity."""
     n, k, nw = model.n_slots, model.capacity, model.n_walls
@@ -123,7 +149,7 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
     bi = Body(*(f[:n, None] for f in bodies))
     dist = segment_distance(bi, bj)
     cutoff = grains.radius[:, None] + bodies.r[safe] + params.skin
-    keep = (candidates < empty) & (candidates != jnp.arange(n)[:, None]) & (dist < cutoff)
+    keep = (candidates < empty) & (candidates > jnp.arange(n)[:, None]) & (dist < cutoff)
     keep = keep & grains.active[:, None]
     count = jnp.sum(keep, axis=1)
     column = jnp.cumsum(keep, axis=1) - 1
@@ -132,15 +158,26 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
     neighbors = jnp.full((n, k + 1), empty, jnp.int32)
     neighbors = neighbors.at[rows, column].set(candidates.astype(jnp.int32), mode="drop")[:, :k]
 
-    # springs follow the neighbour, not the list slot
+    # history follows the neighbour, not the list slot
     same = (old.neighbors[:, None, :] == neighbors[:, :, None]) & (neighbors[:, :, None] < empty)
-    pair_spring = jnp.einsum("ikl,ils->iks", same.astype(old.pair_spring.dtype), old.pair_spring)
+    weight = same.astype(old.pair_spring.dtype)
+    pair_spring = jnp.einsum("ikl,ils->iks", weight, old.pair_spring)
+    pair_load = jnp.einsum("ikl,ils->iks", weight, old.pair_load)
+    known = jnp.any(same, axis=2)
+    old_energy = jnp.where(jnp.isnan(old.pair_energy), 0.0, old.pair_energy)
+    pair_energy = jnp.einsum("ikl,il->ik", weight, old_energy)
+    was_nan = jnp.einsum("ikl,il->ik", weight, jnp.isnan(old.pair_energy).astype(weight.dtype)) > 0
+    pair_energy = jnp.where(known & ~was_nan, pair_energy, jnp.nan)
 
-    max_count = jnp.max(count)
+    mirror, max_mirrored = mirror_table(model, neighbors)
+    max_count = jnp.maximum(jnp.max(count), max_mirrored)
     overflow = old.overflow | (max_count > k) | (max_cell > model.cell_capacity)
     return Contacts(
         neighbors=neighbors,
+        mirror=mirror,
         pair_spring=pair_spring,
+        pair_energy=pair_energy,
+        pair_load=pair_load,
         reference_ends=core_ends(grains),
         overflow=overflow,
         max_neighbors=jnp.maximum(old.max_neighbors, max_count.astype(jnp.int32)),
@@ -150,7 +187,7 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
 
 
 def brute_force_pairs(grains: Grains, skin) -> jnp.ndarray:
-    """(N, N) bool: pairs within ``R_i + R_j + skin`` by all-pairs search (tests)."""
+    """(N, N) bool, symmetric: pairs within ``R_i + R_j + skin`` by all-pairs search (tests)."""
     b = grain_bodies(grains)
     bi = Body(*(f[:, None] for f in b))
     bj = Body(*(f[None, :] for f in b))

@@ -25,6 +25,7 @@ class ConfigError(ValueError):
 
 INTEGRATORS = ("verlet", "gear")
 INSERTIONS = ("top", "surface")
+COHESION_SHARING = ("pair", "contact")
 DTYPES = ("float32", "float64")
 
 
@@ -44,6 +45,9 @@ class Scene:
         gamma_n_over_gamma_t: normal damping ratio.
         mu: Coulomb friction coefficient, grain-grain and grain-wall.
         cohesion_range: ``d_c`` [w], cohesion acts while the surface gap is below it.
+        cohesion_sharing: ``"pair"`` (``F_c`` once per pair, at its closest
+            contact points: a smooth minimum of the gaps) or ``"contact"`` (``F_c``
+            at each contact point: a rod lying on a rod is held at both ends).
         wall_cohesion: walls attract grains like grains do.
         gravity: ``g`` [m/s^2].
         box_width_factor: box width ``W = box_width_factor * d`` [w].
@@ -83,6 +87,7 @@ class Scene:
     gamma_n_over_gamma_t: float = 3.0
     mu: float = 0.5
     cohesion_range: float = 1e-4
+    cohesion_sharing: str = "contact"
     wall_cohesion: bool = True
     gravity: float = 10.0
     box_width_factor: float = 20.0
@@ -220,6 +225,8 @@ def _validate(s: Scene):
              f"box_width_factor: box narrower than a grain ({s.box_width_factor} x d)")
     _require(s.integrator in INTEGRATORS, f"integrator: must be one of {INTEGRATORS}, got {s.integrator!r}")
     _require(s.insertion in INSERTIONS, f"insertion: must be one of {INSERTIONS}, got {s.insertion!r}")
+    _require(s.cohesion_sharing in COHESION_SHARING,
+             f"cohesion_sharing: must be one of {COHESION_SHARING}, got {s.cohesion_sharing!r}")
     _require(s.dtype in DTYPES, f"dtype: must be one of {DTYPES}, got {s.dtype!r}")
     _require(s.neighbor_capacity >= 0, f"neighbor_capacity: must be >= 0, got {s.neighbor_capacity}")
     _require(s.chunk_steps >= 1, f"chunk_steps: must be >= 1, got {s.chunk_steps}")

@@ -28,6 +28,7 @@ class Model:
     n_walls: int
     integrator: str = "verlet"  # "verlet" | "gear"
     cohesion: bool = False  # Bo_g > 0 somewhere
+    cohesion_sharing: str = "pair"  # "pair" | "contact" (jaxdem.contact)
     friction: bool = True  # mu > 0: tangential springs with history
     damping: bool = True
     gravity: bool = True
@@ -57,6 +58,7 @@ class Params:
     gravity: jnp.ndarray  # g [w/s^2]
     dt: jnp.ndarray  # [s]
     skin: jnp.ndarray  # [w]
+    overlap_limit: jnp.ndarray  # [w] a blow-up beyond: max(0.1, 2 x the deepest expected overlap)
     cell_size: jnp.ndarray  # [w]
     wall_x: jnp.ndarray  # (n_w,) wall core centre [w]
     wall_y: jnp.ndarray  # (n_w,)
@@ -75,6 +77,7 @@ class Params:
     insert_speed: jnp.ndarray  # largest initial speed [w/s]
     n_target: jnp.ndarray  # int32, grains to deposit
     relax_threshold: jnp.ndarray  # fraction of the feeding kinetic energy
+    relax_force: jnp.ndarray  # largest net force of a relaxed grain, in its weight
     relax_steps: jnp.ndarray  # int32, steps allowed after feeding
 
 
@@ -100,8 +103,11 @@ class Grains:
 class Contacts:
     """Neighbour list and contact history."""
 
-    neighbors: jnp.ndarray  # (N, K) int32: grain j < N, wall N + w, N + n_w where empty
+    neighbors: jnp.ndarray  # (N, K) int32: grain j > i (half list), wall N + w, N + n_w empty
+    mirror: jnp.ndarray  # (N, K) int32: flat entries i * K + k naming grain j as partner, N K empty
     pair_spring: jnp.ndarray  # (N, K, 4) tangential spring xi per contact slot [w]
+    pair_energy: jnp.ndarray  # (N, K) cohesive energy at the last step [kg w^2/s^2], NaN unknown
+    pair_load: jnp.ndarray  # (N, K, 4) cohesive force on i (x, y), torques on i and j, last step
     reference_ends: jnp.ndarray  # (N, 4) core endpoints at the last build [w]
     overflow: jnp.ndarray  # bool, some list or cell overflowed since the last check
     max_neighbors: jnp.ndarray  # int32, largest neighbour count seen
@@ -130,6 +136,7 @@ class SimState:
     step: jnp.ndarray  # int32, steps integrated
     kinetic_energy: jnp.ndarray  # mean kinetic energy per active grain [kg w^2/s^2]
     touching: jnp.ndarray  # (N,) int32, bodies in contact with each grain after the step
+    force_residual: jnp.ndarray  # largest |net force| / (m g) over active grains after the step
     error: jnp.ndarray  # int32 error code (jaxdem.errors), 0 = fine
     error_step: jnp.ndarray  # int32
     error_grain: jnp.ndarray  # int32

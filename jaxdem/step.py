@@ -1,6 +1,7 @@
 """One time step of one scene, and the batched step with a real rebuild branch.
 
-``step`` reads top to bottom: integrate (forces inside) -> checks -> bookkeeping.
+``step`` reads top to bottom: integrate (forces inside) -> cohesion switch
+impulses -> checks -> bookkeeping.
 ``batched_step`` wraps it: insert grains -> rebuild lists -> step. Insertion and
 rebuilds are decided outside ``vmap`` on predicates reduced over the batch, so
 ``lax.cond`` stays a branch instead of turning into a select that runs the
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from . import deposition, errors, integrators
+from .cohesion import cohesion_impulse
 from .forces import system_forces
 from .neighbors import build, needs_rebuild
 from .state import Model, Params, SimState
@@ -23,7 +25,7 @@ from .state import Model, Params, SimState
 TRACES = collections.Counter()  # model -> times its step was traced (tests: once per run)
 
 
-def _checks(state: SimState, c) -> SimState:
+def _checks(params: Params, state: SimState, c) -> SimState:
     """Record the first blow-up: non-finite values, deep overlap, crossing cores."""
     g = state.grains
     finite = jnp.all(jnp.isfinite(g.position), axis=1) & jnp.all(jnp.isfinite(g.velocity), axis=1)
@@ -32,7 +34,7 @@ def _checks(state: SimState, c) -> SimState:
     overlap = jnp.where(g.active, overlap, -jnp.inf)
     crossing = jnp.any(c.crossing, axis=1)
     codes = jnp.array([errors.NON_FINITE, errors.DEEP_OVERLAP, errors.CROSSING], jnp.int32)
-    flags = jnp.stack([bad_finite, overlap > errors.MAX_OVERLAP, crossing & g.active])
+    flags = jnp.stack([bad_finite, overlap > params.overlap_limit, crossing & g.active])
     any_flag = jnp.any(flags, axis=1)
     kind = jnp.argmax(any_flag)
     grain = jnp.argmax(flags[kind])
@@ -44,6 +46,13 @@ def _checks(state: SimState, c) -> SimState:
         error_grain=jnp.where(new, grain.astype(jnp.int32), state.error_grain),
         error_value=jnp.where(new, value, state.error_value),
     )
+
+
+def force_residual(model: Model, params: Params, grains, force):
+    """Largest ``|net force| / (m g)`` over the active grains (``|F| / m`` without gravity)."""
+    g = params.gravity if model.gravity else jnp.ones_like(params.gravity)
+    ratio = jnp.hypot(force[:, 0], force[:, 1]) / (grains.mass * g)
+    return jnp.max(jnp.where(grains.active, ratio, 0.0), initial=0.0)
 
 
 def make_step(model: Model):
@@ -60,13 +69,19 @@ def make_step(model: Model):
             return f.force, f.torque, f
 
         grains, f = advance(force_fn, params, state.grains)
+        contacts = contacts.replace(pair_spring=f.contacts.spring)
+        if model.cohesion:
+            terms = f.contacts.cohesion
+            grains = cohesion_impulse(model, params, start.grains, grains, contacts, terms)
+            contacts = contacts.replace(pair_energy=terms.energy, pair_load=terms.load)
         state = state.replace(
             grains=grains,
-            contacts=contacts.replace(pair_spring=f.contacts.spring),
+            contacts=contacts,
             step=state.step + 1,
             touching=f.touching,
+            force_residual=force_residual(model, params, grains, f.force),
         )
-        state = _checks(state, f.contacts)
+        state = _checks(params, state, f.contacts)
         state = state.replace(kinetic_energy=deposition.kinetic_energy(state))
         if model.deposition:
             state = deposition.progress(params, state)

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .forces import ContactForces, contact_forces
+from .forces import ContactForces, contact_forces, gather_mirrored, moments, on_grains
 from .orientation import angle_histogram
 from .packing import grain_length
 from .shapes import stadium_area
@@ -57,19 +57,19 @@ def forces_now(model: Model, params: Params, grains: Grains, contacts: Contacts)
 def contact_moment(position, *contact_sets: ContactForces):
     """``M_ab = sum_c l_a F_b`` with ``F`` the force ON the grain, shape (N, 2, 2).
 
+    A grain pair sits once in the list (row of the lower index): its partner gets
+    ``-F`` at the same point, with ``l`` from its own centre.
+
     Args:
         position: (N, 2) grain centres [w].
         contact_sets: :class:`~jaxdem.forces.ContactForces` with fields
             ``(N, M, S)`` (any M, S), forces zero where there is no contact.
     """
-    x, y = position[:, 0, None, None], position[:, 1, None, None]
     total = jnp.zeros(position.shape[:1] + (2, 2), position.dtype)
     for c in contact_sets:
-        lx, ly = c.px - x, c.py - y
-        fx = jnp.where(c.touching, c.fx, 0.0)
-        fy = jnp.where(c.touching, c.fy, 0.0)
-        m = jnp.stack([jnp.stack([lx * fx, lx * fy], -1), jnp.stack([ly * fx, ly * fy], -1)], -2)
-        total = total + jnp.sum(m, axis=(1, 2))
+        own, mirrored = moments(c, position)
+        total = total + jnp.sum(own, axis=1)
+        total = total + gather_mirrored(c.mirror, mirrored)
     return total
 
 
@@ -155,7 +155,8 @@ def contact_counts(pair: ContactForces, wall: ContactForces, active):
 
     Returns ``(grain_contacts (N,), wall_contacts (N,))`` int32, 0 where inactive.
     """
-    grain = jnp.sum(jnp.any(pair.touching, axis=-1), axis=1)
+    touch = jnp.any(pair.touching, axis=-1).astype(jnp.int32)
+    grain = on_grains(pair, touch, touch)
     walls = jnp.sum(jnp.any(wall.touching, axis=-1), axis=1)
     return (jnp.where(active, grain, 0).astype(jnp.int32),
             jnp.where(active, walls, 0).astype(jnp.int32))
@@ -191,7 +192,8 @@ def load_balance(model: Model, params: Params, grains: Grains, pair: ContactForc
     weight = jnp.sum(jnp.where(active, grains.mass, 0.0)) * g
 
     def total(c, f):
-        return jnp.sum(jnp.where(c.touching, f, 0.0), axis=(1, 2))
+        per_entry = jnp.sum(jnp.where(c.touching, f, 0.0), axis=2)
+        return on_grains(c, per_entry, -per_entry)
 
     fx = total(pair, pair.fx) + total(wall, wall.fx)
     fy = total(pair, pair.fy) + total(wall, wall.fy) - grains.mass * g

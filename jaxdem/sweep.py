@@ -791,7 +791,8 @@ def summary(sweep: Sweep, result: SweepResult) -> str:
 
     d = result.data
     keys = [("packing_fraction", "phi"), ("order", "S"), ("janssen_sigma_m", "sigma_m[N/m]"),
-            ("janssen_hs_over_w", "h_s/W")]
+            ("janssen_hs_over_w", "h_s/W"), ("kinetic_energy_ratio", "KE/KE_max"),
+            ("force_residual", "F_res/mg")]
     head = "".join(f"{k:>16}" for k in sweep.grid) + "".join(f"{h:>14}" for _, h in keys)
     lines = [head + f"{'relaxed':>9}{'steps':>9}"]
     for i in range(sweep.n_points):

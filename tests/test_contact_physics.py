@@ -381,7 +381,8 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
 @pytest.mark.xfail(strict=True, reason=(
     "known limitation of the contact model: a rod on a rod on an incline at 0.9 x the "
     "friction angle, started with unloaded springs, slips into a sustained sliding and "
-    "chattering state (~0.3 w/s) instead of coming to rest; it rests when prepared at rest"))
+    "chattering state (~0.3 w/s) instead of coming to rest; it rests when prepared at rest. "
+    "Not the slot-change spring loss: it persists with springs carried across slots"))
 def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
     sim, dt, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.25)
     pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
@@ -389,16 +390,20 @@ def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
 
 
 # ------------------------------------------------------------------ 5. cohesion
-@pytest.mark.parametrize("bond", [1.5, 0.5])
-def test_grain_hanging_under_a_ceiling_by_cohesion(bond):
+@pytest.mark.parametrize("sharing, bond", [("pair", 1.5), ("pair", 0.5), ("contact", 0.75),
+                                           ("contact", 0.25)])
+def test_grain_hanging_under_a_ceiling_by_cohesion(sharing, bond):
     """A rod flat under a horizontal cohesive wall (its lower face at y = 1/2),
-    touching it. Cohesion ``F_c = Bo_g m g`` (shared by the two supports) beats
-    gravity for Bo_g = 1.5: it hangs at ``k delta^1.5 = (Bo_g - 1) m g / 2`` per
-    support; for Bo_g = 0.5 it falls, at (1 - Bo_g) g through the cohesion range d_c
-    and freely after it."""
-    scene = BASE.replace(bond_number=bond)
+    touching it. The pull is ``F_c = Bo_g m g`` shared by the two supports
+    (``"pair"``) or at each of them (``"contact"``, ``2 F_c`` in all), so it beats
+    gravity when ``n Bo_g > 1`` (``n`` = 1 or 2): the rod hangs at ``k delta^1.5 =
+    (n Bo_g - 1) m g / 2`` per support; else it falls, at ``(1 - n Bo_g) g`` through
+    the cohesion range d_c (0.8 d_c at full strength, then the ramp) and freely after it."""
+    scene = BASE.replace(bond_number=bond, cohesion_sharing=sharing)
+    points = 2.0 if sharing == "contact" else 1.0
+    pull = points * bond  # the cohesive pull in weights
     ceiling = Wall((-200.0, 1.0), (200.0, 1.0))
-    d_hold = ((1.5 - 1.0) * MASS * G / (2 * K)) ** (2.0 / 3.0)
+    d_hold = ((pull - 1.0) * MASS * G / (2 * K)) ** (2.0 / 3.0) if pull > 1 else 1e-3
     dt = resting_dt(d_hold)
     sim = prepare_configuration(scene, [[0.0, 0.0]], [0.0], walls=[ceiling], dt=dt, extent=40.0)
     n = steps_for(0.05, dt)
@@ -407,16 +412,27 @@ def test_grain_hanging_under_a_ceiling_by_cohesion(bond):
     time = n * dt
     print(f"\n[measured] Bo_g = {bond}: y(end) = {y[-1]:.4e} w (hold overlap {d_hold:.4e}, "
           f"free fall {-0.5 * G * time**2:.4e})")
-    if bond > 1:
+    if pull > 1:
         # hangs, settled at the hand-derived overlap
         assert y[-1] == pytest.approx(d_hold, rel=1e-3)
         assert abs(y[-1] - y[0]) < 1e-3 * d_hold
         assert abs(float(states[-1].grains.angle[0])) < 1e-9
     else:
-        # net (1 - Bo_g) g downwards while within the cohesion range d_c, then free fall
+        # net (1 - pull f) g downwards through the cohesion range d_c (f = 1 up to
+        # 0.8 d_c, linear to 0 at d_c), then free fall
         d_c = scene.cohesion_range
-        t1 = math.sqrt(2 * d_c / ((1 - bond) * G))
-        v1 = (1 - bond) * G * t1
+
+        def fall(t, state):
+            x, v = state
+            f = min(max((d_c - x) / (0.2 * d_c), 0.0), 1.0)
+            return [v, G * (1.0 - pull * f)]
+
+        def out(t, state):
+            return state[0] - d_c
+
+        out.terminal = True
+        sol = solve_ivp(fall, (0.0, 1.0), [0.0, 0.0], events=out, rtol=1e-12, atol=1e-18)
+        t1, v1 = sol.t_events[0][0], sol.y_events[0][0][1]
         expected = d_c + v1 * (time - t1) + 0.5 * G * (time - t1) ** 2
         assert -y[-1] == pytest.approx(expected, rel=1e-3)
 
@@ -455,7 +471,7 @@ def energy(sim_model, params, state):
     from jaxdem.geometry import pair_weights  # noqa: F401  (weights enter via the forces)
     pair, wall = contact_forces(sim_model, params, state.grains, state.contacts)
     e = kinetic(state.grains)
-    for c, half in ((pair, 0.5), (wall, 1.0)):
+    for c, half in ((pair, 1.0), (wall, 1.0)):  # half list: each pair once
         d = np.asarray(c.overlap)
         fx, fy = np.asarray(c.fx), np.asarray(c.fy)
         fn = np.hypot(fx, fy)

@@ -59,8 +59,10 @@ def pair_force_fn(half_lengths=(1.0, 1.0)):
         model, params, state = sim
         k = model.capacity
         nbr = np.full((2, k), 2, np.int32)
-        nbr[0, 0], nbr[1, 0] = 1, 0
-        contacts = state.contacts.replace(neighbors=jnp.asarray(nbr))
+        nbr[0, 0] = 1  # half list: the pair once, in the row of the lower index
+        mirror = np.full((2, k), 2 * k, np.int32)
+        mirror[1, 0] = 0  # grain 1 is named by entry (0, 0)
+        contacts = state.contacts.replace(neighbors=jnp.asarray(nbr), mirror=jnp.asarray(mirror))
 
         def one(position, angle):
             g = state.grains.replace(position=position, angle=angle)

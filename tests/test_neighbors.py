@@ -98,10 +98,11 @@ def listed_pairs(model, contacts):
 
 
 def brute_pairs(model, params, grains, skin=SKIN):
-    """All grain pairs and grain-wall pairs within ``R_i + R_j + skin``."""
+    """All grain pairs (once, ``i < j``: the list is a half list) and grain-wall pairs
+    within ``R_i + R_j + skin``."""
     n = model.n_slots
     grains_pairs = np.asarray(brute_force_pairs(grains, skin))
-    out = {(i, j) for i, j in zip(*np.nonzero(grains_pairs))}
+    out = {(i, j) for i, j in zip(*np.nonzero(grains_pairs)) if i < j}
     gb, wb = grain_bodies(grains), wall_bodies(params)
     d = np.asarray(segment_distance(Body(*(f[:, None] for f in gb)), Body(*(f[None, :] for f in wb))))
     cut = np.asarray(grains.radius)[:, None] + np.asarray(params.wall_r)[None, :] + skin
@@ -110,12 +111,15 @@ def brute_pairs(model, params, grains, skin=SKIN):
 
 
 def all_pairs_forces(model, params, grains):
-    """Forces with every other grain and every wall listed (the brute-force reference)."""
+    """Forces with every pair (once, in the lower row) and every wall listed (the
+    brute-force reference)."""
     n, nw = model.n_slots, model.n_walls
     big = model.with_capacity(capacity=n - 1 + nw)
-    rows = [[j for j in range(n + nw) if j != i] for i in range(n)]
-    from jaxdem.neighbors import empty_contacts
-    c = empty_contacts(big, grains.position.dtype).replace(neighbors=jnp.asarray(rows, jnp.int32))
+    rows = [[j for j in range(i + 1, n + nw)] + [n + nw] * i for i in range(n)]
+    from jaxdem.neighbors import empty_contacts, mirror_table
+    nbr = jnp.asarray(rows, jnp.int32)
+    c = empty_contacts(big, grains.position.dtype).replace(neighbors=nbr,
+                                                           mirror=mirror_table(big, nbr)[0])
     return system_forces(big, params, grains, c)
 
 
@@ -127,9 +131,9 @@ def test_neighbour_list_equals_brute_force_on_random_packings():
         got = listed_pairs(model, state.contacts)
         want = brute_pairs(model, params, state.grains)
         assert got == want
-        assert len(want) > 2 * model.n_slots  # dense: several neighbours each
-        # the list is full: each grain pair in both rows
-        assert all((j, i) in got for i, j in got if j < model.n_slots)
+        assert len(want) > model.n_slots  # dense: several neighbours each
+        # the list is a half list: each grain pair once, in the row of the lower index
+        assert all(i < j and (j, i) not in got for i, j in got if j < model.n_slots)
         # forces from the list equal the all-pairs forces, and there are contacts
         f_list = system_forces(model, params, state.grains, state.contacts)
         f_all = all_pairs_forces(model, params, state.grains)
@@ -152,6 +156,8 @@ def test_overflow_is_detected_reallocated_and_rerun():
     # the same scene with room for 2 neighbours, rebuilt at its first step
     sim = sim._replace(model=sim.model.with_capacity(capacity=2), state=sim.state.replace(
         contacts=c.replace(neighbors=c.neighbors[:, :2], pair_spring=c.pair_spring[:, :2],
+                           pair_energy=c.pair_energy[:, :2], pair_load=c.pair_load[:, :2],
+                           mirror=jnp.full_like(c.mirror[:, :2], 2 * c.mirror.shape[0]),
                            reference_ends=jnp.full_like(c.reference_ends, 1e9))))
     r = Runner.from_simulation(sim, chunk_steps=STEPS)
     r.advance(STEPS)

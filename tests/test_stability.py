@@ -119,7 +119,7 @@ def _energy_and_bound_fn(model, params, state):
     nb = state.contacts.neighbors
     is_grain = nb < n
     listed = nb < n + model.n_walls
-    twice = jnp.where(is_grain, 0.5, 1.0)  # a grain pair sits in both rows, a wall in one
+    twice = jnp.ones(nb.shape)  # half list: every pair and wall contact sits in one row
     d = jnp.where(c.overlap > 0, c.overlap, 0.0)
     hertz = jnp.sum(twice[..., None] * 0.4 * params.k_n * d**2.5)
     deepest = jnp.max(c.overlap, axis=-1)
@@ -165,6 +165,7 @@ def test_long_rods_short_range_cohesion_finite_listed_and_bounded():
     listed = np.zeros((n, n), bool)
     for i in range(n):
         listed[i, nb[i][nb[i] < n]] = True
+    listed = listed | listed.T  # half list: each pair once, in the lower row
     for margin in (LONG.skin - 2.0 * move, 0.0, LONG.cohesion_range):
         need = np.asarray(brute_force_pairs(s.grains, margin))
         missing = np.argwhere(need & ~listed)
@@ -276,8 +277,9 @@ def test_float32_far_from_the_origin_cannot_resolve_the_cohesion_range():
     assert errors[600.0] > COHESIVE.cohesion_range / 4.0  # the gap is lost in round-off
 
 
-def test_float64_resolves_overlap_and_cohesion_range_hundreds_of_widths_up():
-    scene = COHESIVE.replace(dtype="float64")
+@pytest.mark.parametrize("sharing", ["pair", "contact"])
+def test_float64_resolves_overlap_and_cohesion_range_hundreds_of_widths_up(sharing):
+    scene = COHESIVE.replace(dtype="float64", cohesion_sharing=sharing)
     k = scene.k_n * math.sqrt(scene.width)
     mass, _, _ = grain_constants(scene)
     f_c = scene.bond_number * mass * scene.gravity / scene.width
@@ -289,9 +291,11 @@ def test_float64_resolves_overlap_and_cohesion_range_hundreds_of_widths_up():
             fy = float(sim.state.grains.acceleration[1, 1]) * mass
             forces[height, gap] = fy
     for gap in (-3e-5, 5e-5, 1.5e-4):
-        # two slots (the rods' ends) share the cohesive force and each carry Hertz
+        # two slots (the rods' ends) each carry Hertz, and share the cohesive force
+        # ("pair") or each carry it ("contact")
         hertz = 2.0 * k * max(-gap, 0.0) ** 1.5
         cohesion = f_c if gap < scene.cohesion_range else 0.0
+        cohesion *= 2.0 if sharing == "contact" else 1.0
         expected = hertz - cohesion
         for height in (0.75, 600.0):
             got = forces[height, gap]

@@ -30,7 +30,9 @@ def _contacts(points, forces):
     z = jnp.zeros(shape)
     return ContactForces(jnp.asarray(f[:, 0]).reshape(shape), jnp.asarray(f[:, 1]).reshape(shape),
                          jnp.asarray(p[:, 0]).reshape(shape), jnp.asarray(p[:, 1]).reshape(shape),
-                         jnp.ones(shape, bool), z, z, jnp.zeros(shape[:2], bool))
+                         jnp.ones(shape, bool), z, z, jnp.zeros(shape[:2], bool),
+                         jnp.ones(shape[:2], jnp.int32),  # partner 1 = N: no partner grain
+                         jnp.full(shape[:2], len(p), jnp.int32))  # and no entry names it
 
 
 @pytest.mark.parametrize("alpha", [0.0, 0.4, 2.0])
@@ -79,7 +81,7 @@ def test_float64_analytic_tensor():
             [-2.0 * u[0], 2.0 * u[0]], [-2.0 * u[1], 2.0 * u[1]],
             [1.0 + 1.5 * u[0], 1.0 - 1.5 * u[0]], [2.0 + 1.5 * u[1], 2.0 - 1.5 * u[1]])),
             jnp.ones((1, 2, 1), bool), jnp.zeros((1, 2, 1)), jnp.zeros((1, 2, 1)),
-            jnp.zeros((1, 2), bool))
+            jnp.zeros((1, 2), bool), jnp.ones((1, 2), jnp.int32), jnp.full((1, 2), 2, jnp.int32))
         sigma = stress_from_moment(contact_moment(jnp.asarray(c), cf), jnp.asarray([2.0]),
                                    jnp.asarray([True]))
         assert sigma.dtype == jnp.float64
@@ -117,7 +119,11 @@ def test_parallel_rods_touch_once_per_pair():
 def test_contacts_in_the_stack(relaxed):
     state, pair, (grain, walls) = relaxed[1], relaxed[4], relaxed[5]
     slots = np.asarray(jnp.sum(pair.touching, axis=-1))  # (N, K) touching slots per pair
-    assert np.asarray(grain).tolist() == np.sum(slots > 0, axis=1).tolist()
+    # each pair once (half list): a grain's contacts are its row's and the rows naming it
+    partner = np.asarray(pair.partner)[slots > 0]
+    n = len(grain)
+    mirrored = np.bincount(partner[partner < n], minlength=n)
+    assert np.asarray(grain).tolist() == (np.sum(slots > 0, axis=1) + mirrored).tolist()
     # a middle-row rod: two rods below and two above, one contact each
     row2 = [k for k in range(len(grain)) if abs(float(state.grains.position[k, 1]) - 2.51) < 0.1
             and float(state.grains.half_length[k]) > 0]
@@ -193,11 +199,11 @@ def relaxed():
         pair, wall = forces_now(model, params, state.grains, state.contacts)
         sigma = grain_stress(state.grains, pair, wall)
         counts = contact_counts(pair, wall, state.grains.active)
-        return sigma, load_balance(model, params, state.grains, pair, wall), pair, counts
+        return sigma, load_balance(model, params, state.grains, pair, wall), pair, counts, wall
 
     p, s = index(runner.params, 0), index(runner.state, 0)
-    sigma, balance, pair, counts = analyse(p, s)
-    return p, s, np.asarray(sigma, np.float64), jax.device_get(balance), pair, counts
+    sigma, balance, pair, counts, wall = analyse(p, s)
+    return p, s, np.asarray(sigma, np.float64), jax.device_get(balance), pair, counts, wall
 
 
 def test_relaxed_pile_is_in_equilibrium(relaxed):
@@ -208,7 +214,15 @@ def test_relaxed_pile_is_in_equilibrium(relaxed):
     # bottom load plus side-wall friction carries the weight within 1 %
     total = float(balance.bottom_load + balance.side_friction)
     assert total == pytest.approx(float(balance.weight), rel=1e-2)
-    assert float(balance.side_friction) > 0  # the leaning rods hang on the side walls
+    # the leaning rods push on the side walls, whose friction (its sign and share of the
+    # weight are statically indeterminate: 1e-4 of the weight either way) obeys Coulomb
+    wall = relaxed[6]
+    side = ~(np.abs(np.asarray(params.wall_ux)) >= np.abs(np.asarray(params.wall_uy)))
+    touch = np.asarray(wall.touching) & side[None, :, None]
+    normal = np.abs(np.asarray(wall.fx))[touch]
+    tangential = np.abs(np.asarray(wall.fy))[touch]
+    assert normal.size >= 2 and np.all(normal > 0)
+    assert np.all(tangential <= float(params.mu) * normal * (1 + 1e-4) + 1e-9)
 
 
 def test_relaxed_grain_stresses_are_symmetric_within_their_residual(relaxed):
@@ -232,11 +246,17 @@ def test_relaxed_grain_stresses_are_symmetric_within_their_residual(relaxed):
 def test_vmap_equals_one_at_a_time():
     rng = np.random.default_rng(0)
     n, m = 5, 3
+    partner = rng.integers(0, n + 1, (2, n, m)).astype(np.int32)  # n: a wall, no partner
+    mirror = np.full((2, n, n * m), n * m, np.int32)  # entries naming each grain
+    for b in range(2):
+        for j in range(n):
+            named = np.flatnonzero(partner[b].reshape(-1) == j)
+            mirror[b, j, :named.size] = named
     pos = jnp.asarray(rng.uniform(0, 5, (2, n, 2)), jnp.float32)
     cf = ContactForces(*(jnp.asarray(rng.normal(size=(2, n, m, 4)), jnp.float32)
                          for _ in range(4)), jnp.asarray(rng.uniform(size=(2, n, m, 4)) < 0.6),
                        jnp.zeros((2, n, m, 4)), jnp.zeros((2, n, m, 4)),
-                       jnp.zeros((2, n, m), bool))
+                       jnp.zeros((2, n, m), bool), jnp.asarray(partner), jnp.asarray(mirror))
     area = jnp.full((2, n), 1.8)
     active = jnp.asarray(rng.uniform(size=(2, n)) < 0.8)
 
