@@ -95,7 +95,8 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
 
     m_star = 1.0 / inv_mass
     disc = v_n * v_n + 2.0 * energy * inv_mass
-    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    positive = disc > 0  # double where: no sqrt(0) in a gradient
+    root = jnp.where(positive, jnp.sqrt(jnp.where(positive, disc, 1.0)), 0.0)
     # J = m* (-v_n + sign(v_n) root): the root that vanishes with the energy
     sign = jnp.where(v_n >= 0, 1.0, -1.0)
     impulse = jnp.where(disc >= 0, m_star * (sign * root - v_n), -m_star * v_n)

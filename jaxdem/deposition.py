@@ -114,7 +114,7 @@ def progress(params: Params, state: SimState) -> SimState:
     something (the last one has landed), the mean kinetic energy below
     ``relax_threshold`` times that reference, and no grain with a net force
     above ``relax_force`` of its weight (``RELAX_FORCE``, or what float32 can
-    resolve: :func:`jaxdem.model.relax_force`).
+    resolve: :func:`jaxdem.scales.relax_force`).
     """
     feed = state.feed
     ke = state.kinetic_energy
