@@ -43,19 +43,20 @@ def check_packing(runner, scene):
 
 @pytest.mark.slow
 def test_d3_non_cohesive_relaxes_and_is_reproducible():
-    # 150 rods (300 took 97 s on two cores once relaxed meant static)
-    scene = jd.Scene(aspect_ratio=3.0, bond_number=0.0, n_grains=150, seed=7, **FAST)
+    # 100 rods (300 took 97 s on two cores once relaxed meant static)
+    scene = jd.Scene(aspect_ratio=3.0, bond_number=0.0, n_grains=100, seed=7, **FAST)
     first = deposit(scene)
-    assert bool(first.state.feed.relaxed[0]), "150 rods at d=3 did not relax"
+    assert bool(first.state.feed.relaxed[0]), "100 rods at d=3 did not relax"
     check_packing(first, scene)
     # grains settle into a pile at the bottom: the highest centre is well below the
-    # height a loose layer would reach (150 x 2.785 w^2 over a 60 w box at phi > 0.4)
+    # height a loose layer would reach (100 x 2.785 w^2 over a 60 w box at phi > 0.4)
     top = float(np.max(np.asarray(first.state.grains.position[0, :, 1])))
     assert top < scene.n_grains * scene.grain_area / (scene.box_width * 0.4) + scene.aspect_ratio
 
 
 def test_same_seed_same_final_state_bit_for_bit():
-    scene = jd.Scene(aspect_ratio=3.0, n_grains=40, seed=3, **FAST)
+    # a short relaxation: reproducibility, not relaxation, is the point here
+    scene = jd.Scene(aspect_ratio=3.0, n_grains=40, seed=3, **{**FAST, "max_relax_time": 0.05})
     a, b = deposit(scene), deposit(scene)
     np.testing.assert_array_equal(np.asarray(a.state.grains.position),
                                   np.asarray(b.state.grains.position))

@@ -269,10 +269,13 @@ def _worker_sweep(tiny):
     """tiny.toml as a worker sweep: one point per batch, each in its own shapes;
     Bo_g in {1e3, 2e3}, so two points share a static model (and its compiled
     program, which each device needs compiled for itself)."""
+    # chunks of 10 steps: the interrupt below (both batches three chunks in) lands
+    # early in the batches whatever the compile times (a cold cache in CI)
     return parse_sweep(tiny.text.replace('batching = "grid"', 'batching = "shape"')
                        .replace("bond_number = [0, 1e3]", "bond_number = [1e3, 2e3]")
                        .replace("max_batch = 2", "max_batch = 1").replace("workers = 1",
-                                                                           "workers = 2"))
+                                                                           "workers = 2")
+                       .replace("chunk_steps = 50", "chunk_steps = 10"))
 
 
 def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
@@ -311,6 +314,7 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
                 os.kill(os.getpid(), signal.SIGINT)
         try:
             run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
+            print(json.dumps(dict(interrupted=False, sent=sent, counts=counts)))
         except KeyboardInterrupt:
             import numpy as np
             with np.load({out!r} + ".parts.npz") as npz:
@@ -325,6 +329,7 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
         env=_subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
     assert proc.returncode == 0 and proc.stdout.strip(), proc.stderr[-3000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info.get("interrupted", True), f"the sweep finished before the interrupt: {info}"
     assert info["devices"] == 2 and info["threads"] == 2
     # every batch begun is either finished (in the parts file) or checkpointed;
     # one that finished just as the interrupt came needs no checkpoint
