@@ -331,11 +331,16 @@ class _BatchRun:
         futures = [pool.submit(worker, d) for d in devices]
         try:
             errors = []
-            for f in cf.as_completed(futures):
-                exc = f.exception()
-                if exc is not None and not isinstance(exc, _Stop):
-                    errors.append(exc)
-                    self.stop.set()
+            pending = set(futures)
+            while pending:
+                # wake twice a second: a SIGINT delivered to another thread is handled
+                # (raised here) only when this thread runs Python again
+                done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+                for f in done:
+                    exc = f.exception()
+                    if exc is not None and not isinstance(exc, _Stop):
+                        errors.append(exc)
+                        self.stop.set()
             if errors:
                 raise errors[0]
         except KeyboardInterrupt:

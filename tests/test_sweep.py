@@ -311,7 +311,7 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
             threads.add(threading.get_ident())
             if not sent and len(counts) >= 2 and min(counts.values()) >= 3:
                 sent.append(k)
-                os.kill(os.getpid(), signal.SIGINT)
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
         try:
             run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
             print(json.dumps(dict(interrupted=False, sent=sent, counts=counts)))
