@@ -1,19 +1,7 @@
 """Sweeps: a grid of scenes run as vmapped, sharded batches of one compiled program.
 
-A sweep file (TOML) has three tables::
-
-    [scene]            # Scene fields shared by every point (jaxdem.scene.Scene)
-    n_grains = 300
-    [grid]             # lists; the grid is their Cartesian product, first key slowest
-    aspect_ratio = [2, 3, 5, 10]
-    bond_number = [0, 1e3, 1e4]
-    [grid.zip]         # optional: lists of one length that vary together: one axis,
-                       # the slowest of the product
-    n_grains = ...
-    [sweep]            # optional run options (SweepOptions)
-    max_batch = 0
-
-The file format is :mod:`jaxdem.sweep_file` (re-exported here).
+A sweep file (TOML: ``[scene]``, ``[grid]``, ``[grid.zip]``, ``[sweep]``) is read by
+:mod:`jaxdem.sweep_file` (re-exported here).
 
 Data flow: ``load_sweep -> [batch: prepare -> shard -> Runner.run_deposition ->
 measure -> parts file]* -> io.write_result``. What a batch holds is the
