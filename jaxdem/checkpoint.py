@@ -5,7 +5,9 @@ rename) holding every leaf of the batched ``params`` and ``state`` pytrees as a
 numpy array (named by field path, e.g. ``state.grains.position``), and a JSON
 ``meta`` entry with the static :class:`~jaxdem.state.Model` fields (capacities
 grown during the run included), the configuration text, its SHA-256 hash, the
-wall time integrated so far and the jaxdem version.
+wall time integrated so far and the jaxdem version. A run that keeps frames
+(:mod:`jaxdem.frames`) also stores them, cut at the checkpoint's step, as
+``frames.<name>`` arrays in the packed layout, and their schedule as ``meta["frames"]``.
 
 Bit-for-bit resumption: the runner checkpoints only at chunk boundaries and
 ``run_deposition`` advances in whole chunks of ``chunk_steps`` from wherever the
@@ -70,6 +72,7 @@ class Header:
     wall_seconds: float  # [s] integrated so far
     reallocations: int
     jaxdem_version: str
+    frames: Optional[dict] = None  # {"count": K, "every": [...]} when frames are kept
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +80,7 @@ class Checkpoint:
     header: Header
     params: object  # jaxdem.state.Params, leading axis B
     state: object  # jaxdem.state.SimState, leading axis B
+    frames: Optional[dict] = None  # packed frames (jaxdem.frames), or None
 
     @property
     def model(self):
@@ -117,17 +121,23 @@ def _build(cls, prefix: str, arrays: dict, used: set):
 # ---- save / read / load --------------------------------------------------------------
 
 
-def save(path: str, runner, config) -> None:
+def save(path: str, runner, config, frames=None) -> None:
     """Write the runner's whole batched state atomically to ``path``.
 
     Args:
         path: checkpoint file (``.npz`` content, any name).
         runner: a :class:`~jaxdem.runner.Runner` at a chunk boundary.
         config: the :class:`Scene` (or the sweep's TOML text) the run was made from.
+        frames: the run's :class:`~jaxdem.frames.Recorder` (default: ``runner.frames``
+            if it has one); its frames up to the state's step are saved.
     """
     arrays = {}
     _flatten(runner.params, "params.", arrays)
     _flatten(runner.state, "state.", arrays)
+    frames = frames if frames is not None else getattr(runner, "frames", None)
+    if frames is not None:
+        packed = frames.packed(upto=np.asarray(runner.state.step))
+        arrays.update({"frames." + k: v for k, v in packed.items()})
     from . import __version__
 
     meta = {
@@ -135,6 +145,7 @@ def save(path: str, runner, config) -> None:
         "model": dataclasses.asdict(runner.model), "wall_seconds": float(runner.wall_seconds),
         "reallocations": int(getattr(runner, "reallocations", 0)), "jaxdem_version": __version__,
         "steps": np.asarray(runner.state.step).reshape(-1).tolist(),
+        "frames": frames.meta() if frames is not None else None,
     }
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -230,7 +241,7 @@ def read_header(path: str) -> Header:
                   model=_model_from(meta["model"]), steps=tuple(meta["steps"]),
                   wall_seconds=float(meta["wall_seconds"]),
                   reallocations=int(meta["reallocations"]),
-                  jaxdem_version=meta["jaxdem_version"])
+                  jaxdem_version=meta["jaxdem_version"], frames=meta.get("frames"))
 
 
 def _difference(stored: str, config) -> str:
@@ -275,21 +286,41 @@ def load(path: str, config=None) -> Checkpoint:
         jax.config.update("jax_enable_x64", True)
     from .state import Params, SimState
 
-    used: set = set()
+    frames = {k[len("frames."):]: v for k, v in arrays.items() if k.startswith("frames.")}
+    used: set = {"frames." + k for k in frames}
     params = _build(Params, "params.", arrays, used)
     state = _build(SimState, "state.", arrays, used)
     extra = sorted(set(arrays) - used)
     if extra:
         raise ConfigError(f"checkpoint: unexpected leaf '{extra[0]}' (written by another version?)")
-    return Checkpoint(header, params, state)
+    return Checkpoint(header, params, state, frames if header.frames else None)
 
 
-def restore(ckpt: Checkpoint, **runner_kwargs):
-    """A :class:`~jaxdem.runner.Runner` continuing from ``ckpt`` (same chunk sequence)."""
+def check_frames(path: str, header: Header, count: int) -> None:
+    """:class:`ConfigError` (one line) unless the checkpoint keeps ``count`` frames
+    (0: none), as the resumed run asks."""
+    had = int(header.frames["count"]) if header.frames else 0
+    if had != int(count):
+        raise ConfigError(f"frames (--frames): resume: {path} was written with "
+                          f"{had or 'no'} frames, this run asks for {count or 'none'}")
+
+
+def restore(ckpt: Checkpoint, width=None, **runner_kwargs):
+    """A :class:`~jaxdem.runner.Runner` continuing from ``ckpt`` (same chunk sequence);
+    its frames, when the checkpoint keeps some, continue in ``runner.frames``
+    (``width``: the scenes' grain width ``w`` [m], for the contact forces in N)."""
     from .runner import Runner
 
-    return Runner(ckpt.model, ckpt.params, ckpt.state, wall_seconds=ckpt.header.wall_seconds,
-                  reallocations=ckpt.header.reallocations, **runner_kwargs)
+    runner = Runner(ckpt.model, ckpt.params, ckpt.state, wall_seconds=ckpt.header.wall_seconds,
+                    reallocations=ckpt.header.reallocations, **runner_kwargs)
+    if ckpt.header.frames:
+        from .frames import Recorder
+
+        if width is None:
+            raise ValueError("restore: a checkpoint with frames needs the grain width")
+        runner.frames = Recorder.from_packed(int(ckpt.header.frames["count"]), ckpt.frames,
+                                             np.asarray(ckpt.params.dt, float), width)
+    return runner
 
 
 def maybe_remove(path: Optional[str]):

@@ -41,7 +41,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ALIASES = {"aspect_ratio": "--aspect", "bond_number": "--bond", "n_grains": "--particles"}
-DISPATCHED = {"sweep": "jaxdem.sweep", "calibrate": "jaxdem.calibrate"}
+DISPATCHED = {"sweep": "jaxdem.sweep", "calibrate": "jaxdem.calibrate",
+              "export": "jaxdem.export"}
 
 
 class UsageError(Exception):
@@ -97,11 +98,26 @@ def build_parser() -> argparse.ArgumentParser:
     dep.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     dep.add_argument("--no-measure", action="store_true",
                      help="skip the measurements (the result has no measure group)")
+    dep.add_argument("--frames", type=int, default=0, metavar="K",
+                     help="keep K snapshots evenly spaced in simulated time, the last the "
+                          "final state, in the result's frames group (jaxdem.frames)")
     _add_scene_options(dep)
 
     plot = sub.add_parser("plot", help="draw the paper's figures from a result file")
     plot.add_argument("file", help="result file (HDF5)")
-    plot.add_argument("--out", required=True, help="directory for the PNG files")
+    plot.add_argument("--out", help="directory for the PNG files")
+    plot.add_argument("--forces", action="store_true",
+                      help="also draw the force chains (results with frames) and the Janssen "
+                           "profiles one panel per d")
+    plot.add_argument("--movie", metavar="OUT.mp4|OUT.gif",
+                      help="draw the result's frames as a movie instead (jaxdem.movie)")
+    plot.add_argument("--color", choices=("orientation", "pressure"), default="orientation",
+                      help="movie: colour grains by orientation or by grain pressure")
+    plot.add_argument("--point", type=int, default=0, metavar="I",
+                      help="movie: the sweep point to draw (row I of the result)")
+    plot.add_argument("--fps", type=float, default=10.0, help="movie: frames per second")
+    plot.add_argument("--size", default="800x600", metavar="WxH",
+                      help="movie: frame size in pixels (even numbers)")
     for name, module in DISPATCHED.items():
         sub.add_parser(name, help=f"handled by {module}.main (run 'jaxdem {name} --help')",
                        add_help=False)
@@ -213,8 +229,10 @@ def check_deposit(args):
     if args.snapshot:
         check_output_file(args.snapshot, "snapshot")
         snapshot = _snapshot_fn()
+    if args.frames < 0:
+        raise ConfigError(f"frames (--frames): must be >= 0, got {args.frames}")
     if args.resume:
-        checkpoint.check_config(ckpt_path, scene)
+        checkpoint.check_frames(ckpt_path, checkpoint.check_config(ckpt_path, scene), args.frames)
         checkpoint.verify(ckpt_path)
     check_precision(scene, box_geometry(scene)[1])
     measure = None if args.no_measure else _optional_module("jaxdem.measure")
@@ -252,18 +270,26 @@ def deposit(args) -> int:
     ts = time_step(scene)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
-    save = lambda runner, path=ckpt_path: checkpoint.save(path, runner, scene)  # noqa: E731
+    recorder = None  # the run's frames (jaxdem.frames), set below
+    save = lambda runner, path=ckpt_path: checkpoint.save(  # noqa: E731
+        path, runner, scene, frames=recorder)
     options = dict(chunk_steps=scene.chunk_steps, progress=record,
                    checkpoint=outputs.tolerant(save, ckpt_path, "jaxdem deposit"),
                    checkpoint_seconds=scene.checkpoint_seconds,
                    hint=f"dt = {ts.dt:.3g} s, contact time {ts.contact_time:.3g} s")
     if args.resume:
-        runner = checkpoint.restore(checkpoint.load(ckpt_path, scene), **options)
+        runner = checkpoint.restore(checkpoint.load(ckpt_path, scene), width=[scene.width],
+                                    **options)
         done = bool(np.all(np.asarray(runner.state.feed.done)))
         print(f"{'writing the result of the finished run' if done else 'resuming'} from step "
               f"{int(runner.steps.min())} ({ckpt_path})", file=sys.stderr)
     else:
         runner = Runner.from_simulation(prepare_deposition(scene), **options)
+        if args.frames:
+            from .frames import Recorder
+
+            runner.frames = Recorder.for_run(runner, args.frames, [scene.width])
+    recorder = runner.frames
 
     try:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
@@ -369,13 +395,19 @@ def plot(args) -> int:
     from . import io
 
     io.check_result_file(args.file)
+    if args.movie:
+        from .movie import main_movie
+
+        return main_movie(args)
+    if not args.out:
+        raise UsageError("the following arguments are required: --out (or --movie)")
     check_output_dir(args.out, "out")
     module = _optional_module("jaxdem.plot")
     if module is None:
         raise ConfigError("plot: jaxdem.plot is not available in this installation")
     try:
         os.makedirs(args.out, exist_ok=True)
-        module.plot_file(args.file, args.out)
+        module.plot_file(args.file, args.out, **({"forces": True} if args.forces else {}))
     except OSError as exc:  # the figures directory changed under us
         where = exc.filename or args.out
         print(f"jaxdem plot: cannot write {where} ({outputs.reason(exc)})", file=sys.stderr)

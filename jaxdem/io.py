@@ -16,6 +16,9 @@ dataset                     shape        meaning [unit]
                                          ``_bins``) have no batch axis
 ``relaxed``                 (B,)         the packing relaxed before the step limit (bool)
 ``steps``                   (B,)         steps integrated
+``frames/*``                (B, F, ...)  optional: snapshots of the run in the packed
+                                         layout of :mod:`jaxdem.frames` (chunked,
+                                         gzip-compressed, one chunk per frame)
 ==========================  ===========  ===============================================
 
 Root attributes: ``format_version`` (:data:`FORMAT_VERSION`; files without it
@@ -157,7 +160,8 @@ def _measure_arrays(measurements: Mapping, b: int) -> dict:
 
 
 def write_result(path: str, *, config, aspect, bond, position, angle, active, relaxed, steps,
-                 dt, wall_seconds: float, width, measurements: Optional[Mapping] = None) -> None:
+                 dt, wall_seconds: float, width, measurements: Optional[Mapping] = None,
+                 frames: Optional[Mapping] = None) -> None:
     """Write a result file in the SPEC 5 layout, atomically.
 
     Args:
@@ -170,6 +174,8 @@ def write_result(path: str, *, config, aspect, bond, position, angle, active, re
         width: grain width ``w`` [m], scalar or (B,).
         measurements: ``{name: array}`` from :func:`jaxdem.measure.measure`, or
             None to write no ``measure`` group.
+        frames: packed frames (:meth:`jaxdem.frames.Recorder.packed`), or None to
+            write no ``frames`` group.
     """
     text = config.to_toml() if isinstance(config, Scene) else str(config)
     position = np.asarray(position)
@@ -206,12 +212,33 @@ def write_result(path: str, *, config, aspect, bond, position, angle, active, re
                 ds = f.create_dataset(key, data=value)
                 if key in DATASET_UNITS:
                     ds.attrs["unit"] = DATASET_UNITS[key]
+            if frames is not None:
+                _write_frames(f, frames, b)
             f.flush()
+
+
+def _write_frames(f, frames: Mapping, b: int) -> None:
+    """The ``frames`` group: per-frame arrays chunked one frame per chunk, gzip."""
+    from .frames import UNITS
+
+    group = f.create_group("frames")
+    for key, value in frames.items():
+        value = np.asarray(value)
+        if value.ndim == 0 or (key not in ("contact_pair", "contact_point", "contact_force")
+                               and value.shape[0] != b):
+            raise ValueError(f"frames/{key}: expected leading batch axis {b}, got {value.shape}")
+        options = {}
+        if value.size:
+            chunks = (1, 1) + value.shape[2:] if value.ndim >= 3 else True
+            options = dict(chunks=chunks, compression="gzip", compression_opts=4, shuffle=True)
+        ds = group.create_dataset(key, data=value, **options)
+        ds.attrs["unit"] = UNITS.get(key, "1")
 
 
 def write_run(path: str, runner, scenes: Sequence[Scene], config=None,
               measurements: Optional[Mapping] = None) -> None:
-    """Write the state of a finished :class:`~jaxdem.runner.Runner` (batch of ``scenes``).
+    """Write the state of a finished :class:`~jaxdem.runner.Runner` (batch of ``scenes``),
+    with its frames when it keeps some (``runner.frames``).
 
     ``config`` defaults to the single scene; pass the sweep's TOML text for a sweep.
     """
@@ -231,7 +258,8 @@ def write_run(path: str, runner, scenes: Sequence[Scene], config=None,
         active=np.asarray(state.grains.active), relaxed=np.asarray(state.feed.relaxed),
         steps=np.asarray(state.step), dt=np.asarray(runner.params.dt, float),
         wall_seconds=runner.wall_seconds, width=[s.width for s in scenes],
-        measurements=measurements)
+        measurements=measurements,
+        frames=runner.frames.packed() if getattr(runner, "frames", None) is not None else None)
 
 
 class ResultFileError(ConfigError):

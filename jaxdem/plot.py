@@ -14,7 +14,12 @@ scene's ``d``), the ``measure/`` group and the root attribute ``width`` (``w`` [
 - ``fig4_principal_polar.png``: polar ``P(phi)`` of the major principal
   stress direction, one panel per ``d``;
 - ``fig5_pressure.png``: ``tr(sigma_bar)`` against ``x = h / W`` with the
-  Janssen fits.
+  Janssen fits;
+- with ``forces=True`` (``jaxdem plot --forces``), ``fig6_force_chains.png``
+  (results with frames) and ``fig7_janssen.png`` (one panel per ``d``):
+  :mod:`jaxdem.plot_forces`.
+
+``jaxdem plot FILE --movie OUT.mp4`` draws the frames instead: :mod:`jaxdem.movie`.
 
 Host-only (numpy, h5py, matplotlib through the Agg canvas; the global pyplot
 backend is left alone). Never imported by jitted code.
@@ -285,6 +290,29 @@ def fig_principal(data: dict, out_dir: str) -> str:
     return _save(fig, out_dir, "fig4_principal_polar.png")
 
 
+def profile_with_fit(ax, m: dict, b: int, x, xs, fitted, colour: str, label: str, ms=5):
+    """Scene ``b``'s pressure profile (filled: fitted points) and its Janssen curve on
+    ``ax``; returns ``(sigma_m [N/m], h_s / W)``."""
+    p = np.asarray(m["pressure_profile"][b], float)
+    use = fitted[b] & np.isfinite(p)
+    ax.plot(x[use], p[use], "o", color=colour, ms=ms, label=label)
+    rest = ~use & np.isfinite(p)
+    ax.plot(x[rest], p[rest], "o", color=colour, ms=ms, mfc="none")
+    sm, hs = float(m["janssen_sigma_m"][b]), float(m["janssen_hs_over_w"][b])
+    if np.isfinite(sm) and np.isfinite(hs) and hs > 0:
+        ax.plot(xs, sm * -np.expm1(-xs / hs), "-", color=colour, lw=1.2)
+    return sm, hs
+
+
+def depth_axes(ax):
+    """Axes of a pressure profile: depth from 0, pressure from 0, grid, legend."""
+    ax.set_xlabel(r"depth $x = h / W$")
+    ax.set_xlim(left=0)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
 def fig_pressure(data: dict, out_dir: str) -> str:
     """Fig. 5: pressure against depth with the Janssen fits."""
     m, aspect, bond = data["measure"], data["aspect"], data["bond"]
@@ -294,29 +322,21 @@ def fig_pressure(data: dict, out_dir: str) -> str:
     ax = fig.add_subplot()
     xs = np.linspace(0.0, float(np.nanmax(x)) if x.size else 1.0, 200)
     for i, b in enumerate(_order(aspect, bond)):
-        colour = f"C{i % 10}"
-        p = np.asarray(m["pressure_profile"][b], float)
-        use = fitted[b] & np.isfinite(p)
-        ax.plot(x[use], p[use], "o", color=colour, ms=5, label=_label(aspect[b], bond[b]))
-        rest = ~use & np.isfinite(p)
-        ax.plot(x[rest], p[rest], "o", color=colour, ms=5, mfc="none")
-        sm, hs = float(m["janssen_sigma_m"][b]), float(m["janssen_hs_over_w"][b])
+        sm, hs = profile_with_fit(ax, m, b, x, xs, fitted, f"C{i % 10}",
+                                  _label(aspect[b], bond[b]))
         if np.isfinite(sm) and np.isfinite(hs) and hs > 0:
-            ax.plot(xs, sm * -np.expm1(-xs / hs), "-", color=colour, lw=1.2,
+            ax.plot([], [], "-", color=f"C{i % 10}", lw=1.2,
                     label=rf"fit: $\sigma_m$ = {sm:.3g} N/m, $h_s/W$ = {hs:.2f}")
-    ax.set_xlabel(r"depth $x = h / W$")
+    depth_axes(ax)
     ax.set_ylabel(r"pressure tr$\,\bar\sigma$ [N/m]")
-    ax.set_xlim(left=0)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
     ax.set_title(r"Pressure profiles and $\sigma = \sigma_m (1 - e^{-x/h_s})$ (open: not fitted)",
                  fontsize=9)
     return _save(fig, out_dir, "fig5_pressure.png")
 
 
-def plot_file(path_h5: str, out_dir: str) -> list:
-    """Write the paper's figures for a result file; returns the PNG paths."""
+def plot_file(path_h5: str, out_dir: str, forces: bool = False) -> list:
+    """Write the paper's figures for a result file; returns the PNG paths.
+    ``forces``: also the force chains and the Janssen figure per ``d``."""
     os.makedirs(out_dir, exist_ok=True)
     data = read_for_plot(path_h5)
     paths = [fig_packing(data, out_dir)]
@@ -331,4 +351,11 @@ def plot_file(path_h5: str, out_dir: str) -> list:
         paths.append(fig_principal(data, out_dir))
     if "pressure_profile" in m:
         paths.append(fig_pressure(data, out_dir))
+    if forces:
+        from .plot_forces import fig_force_chains, fig_janssen
+
+        chains = fig_force_chains(path_h5, out_dir)
+        paths += [chains] if chains else []
+        if "pressure_profile" in m:
+            paths.append(fig_janssen(data, out_dir))
     return paths

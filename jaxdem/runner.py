@@ -5,7 +5,10 @@ State always carries a leading batch axis ``B`` (``B = 1`` for a single scene).
 After each chunk the host reads a handful of scalars: neighbour overflow (the
 list is re-allocated larger and the chunk re-run from its start), blow-ups
 (raised as :class:`~jaxdem.errors.SimulationError` with step, grain and cause)
-and, for depositions, whether every scene has finished.
+and, for depositions, whether every scene has finished. A
+:class:`~jaxdem.frames.Recorder` given as ``frames`` takes its snapshots at
+chunk boundaries (chunks are never shortened for it) and the final state when a
+run ends.
 """
 
 from __future__ import annotations
@@ -103,6 +106,7 @@ class Runner:
         hint: appended to blow-up messages (e.g. the time-step limit).
         progress: ``callable(runner)`` called after each chunk, or None.
         checkpoint: ``callable(runner)`` called every ``checkpoint_seconds``.
+        frames: a :class:`~jaxdem.frames.Recorder` (snapshots between chunks), or None.
     """
 
     model: Model
@@ -116,6 +120,7 @@ class Runner:
     wall_seconds: float = 0.0  # time spent integrating (compilation excluded)
     compile_seconds: float = 0.0  # time spent compiling chunks
     reallocations: int = 0
+    frames: Optional[object] = None
 
     @classmethod
     def from_simulation(cls, sim: Simulation, **kwargs) -> "Runner":
@@ -160,6 +165,8 @@ class Runner:
         # model and state change together, only once the chunk has succeeded
         self.model, self.state = model, out
         self._raise_errors()
+        if self.frames is not None:
+            self.frames.after_chunk(self)
 
     def _raise_errors(self):
         err = np.asarray(self.state.error)
@@ -180,6 +187,7 @@ class Runner:
             self._chunk(length)
             done += length
             last_ckpt = self._after_chunk(last_ckpt)
+        self._finish_frames()
         return self.state
 
     def run_deposition(self, max_steps: int | None = None) -> SimState:
@@ -190,7 +198,13 @@ class Runner:
                 break
             self._chunk(self.chunk_steps)
             last_ckpt = self._after_chunk(last_ckpt)
+        self._finish_frames()
         return self.state
+
+    def _finish_frames(self):
+        """The final state as every scene's last frame."""
+        if self.frames is not None:
+            self.frames.finish(self)
 
     def _after_chunk(self, last_ckpt: float) -> float:
         if self.progress is not None:

@@ -17,7 +17,8 @@ Files next to ``OUT``: ``OUT.parts.npz`` (the finished batches' results and
 the batch layout, rewritten atomically after each batch) and ``OUT.ckpt`` (the
 batch in progress, :mod:`jaxdem.checkpoint`, every ``checkpoint_seconds`` and
 on Ctrl-C / SIGTERM; ``OUT.ckpt.bK`` for each batch in progress when several
-``workers`` integrate batches at once, one per device thread). ``resume=True``
+``workers`` integrate batches at once, one per device thread; the batches
+are run by :mod:`jaxdem.sweep_batch`). ``resume=True``
 continues from them bit for bit; they are removed once ``OUT`` is written. The result is the SPEC 5 layout with one row
 per grid point in grid order; its ``config`` attribute is the sweep's TOML text.
 
@@ -47,6 +48,8 @@ from .scene import ConfigError
 from .sweep_file import (PARTS_FORMAT, SHARED_ONLY, TABLES, Sweep, SweepOptions,  # noqa: F401
                          grid_points, load_sweep, parse_sweep, sweep_hash)
 from .sharding import Layout, batch_simulation, grid_model  # noqa: F401 (re-exported)
+from .sweep_batch import (SweepError, _BatchRun, _Boundary, _Stop,  # noqa: F401 (re-exported)
+                          _write_parts)
 
 # ---- running -----------------------------------------------------------------------------
 
@@ -63,18 +66,8 @@ class SweepResult:
     workers: int = 1  # batches integrated at once
 
 
-class SweepError(RuntimeError):
-    """A grid point blew up (names the point)."""
-
-
 def parts_path(out: str) -> str:
     return str(out) + ".parts.npz"
-
-
-def _batch_config(sweep: Sweep, layout: Layout, k: int) -> str:
-    return (sweep.text + f"\n# jaxdem sweep batch {k + 1}/{len(layout.batches)}, "
-            f"size {layout.sizes[k]}, {layout.batching} model, "
-            f"points {list(layout.batches[k])}\n")
 
 
 def read_parts(path: str, sweep: Sweep):
@@ -85,31 +78,6 @@ def read_parts(path: str, sweep: Sweep):
     if meta.get("sweep_hash") != sweep_hash(sweep):
         raise ConfigError(f"resume: {path} was written for another sweep file")
     return meta, arrays
-
-
-def _write_parts(path: str, meta: dict, arrays: dict):
-    import numpy as np
-
-    from .io import atomic_path
-
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
-
-
-def _host_results(runner, n_real: int, measurements: dict) -> dict:
-    """This batch's rows (padding dropped) as numpy arrays keyed like the result file."""
-    import numpy as np
-
-    from . import sharding as sh
-
-    s = sh.to_host(runner.state)
-    out = {"state/position": s.grains.position, "state/angle": s.grains.angle,
-           "state/active": s.grains.active, "relaxed": s.feed.relaxed, "steps": s.step,
-           "dt": np.asarray(sh.to_host(runner.params.dt), float)}
-    for key, value in sh.to_host(measurements).items():
-        out["measure/" + key] = value
-    return {k: (v if k.endswith(("_depth", "_bins")) else v[:n_real]) for k, v in out.items()}
 
 
 def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool = True, *,
@@ -196,176 +164,20 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
                        meta["slot_steps"], run.last_state, n_workers)
 
 
-class _Stop(Exception):
-    """Raised inside a worker after its checkpoint when the sweep is being stopped."""
-
-
-class _BatchRun:
-    """Runs batches of a sweep (one at a time, or one per worker thread) and
-    records their results; shared state is touched under ``lock``."""
-
-    def __init__(self, sweep, layout, model, meta, arrays, ppath, resume, on_chunk, bar):
-        """``model``: the grid's static model at the capacity the run has reached."""
-        import threading
-
-        self.sweep, self.layout, self.model = sweep, layout, model
-        self.meta, self.arrays = meta, arrays
-        self.ppath, self.resume, self.on_chunk, self.bar = ppath, resume, on_chunk, bar
-        self.lock = threading.Lock()
-        self.stop = threading.Event()
-        self.last_state = None
-
-    def batch(self, k: int, cpath: str, sharding, device):
-        """Run batch ``k`` to the end and record it. ``device``: place it there
-        (a worker) instead of sharding it over the mesh."""
-        import jax
-        import numpy as np
-
-        from . import checkpoint
-        from . import sharding as sh
-        from .errors import SimulationError
-        from .measure import measure
-        from .runner import Runner
-
-        sweep, layout, meta = self.sweep, self.layout, self.meta
-        points = layout.batches[k]
-        config = _batch_config(sweep, layout, k)
-        record = {}
-        place = (lambda t: sh.put_batch(t, sharding)) if device is None else (
-            lambda t: jax.device_put(t, device))
-
-        def save(r):
-            host = _Boundary(r.model, sh.to_host(r.params), sh.to_host(r.state), r.wall_seconds,
-                             r.reallocations)
-            if sh.is_writer():
-                checkpoint.save(cpath, host, config)
-
-        def after_chunk(r):
-            record["boundary"] = (r.model, r.params, r.state, r.wall_seconds, r.reallocations)
-            with self.lock:
-                if self.bar is not None:
-                    self.bar(r, k, meta)
-                if self.on_chunk is not None:
-                    self.on_chunk(r, k)
-            if self.stop.is_set():
-                save(r)
-                raise _Stop
-
-        options = dict(chunk_steps=sweep.chunk_steps, progress=after_chunk, checkpoint=save,
-                       checkpoint_seconds=sweep.checkpoint_seconds)
-        if self.resume and os.path.exists(cpath) and checkpoint.read_header(cpath).config == config:
-            runner = checkpoint.restore(checkpoint.load(cpath, config), **options)
-            runner.params, runner.state = place(runner.params), place(runner.state)
-        else:
-            with self.lock:
-                start = layout.model(sweep.scenes, k, self.model)
-            sim = sh.batch_simulation([sweep.scenes[i] for i in
-                                       sh.pad_indices(points, layout.sizes[k])], start)
-            runner = Runner(sim.model, place(sim.params), place(sim.state), **options)
-        try:
-            runner.run_deposition(max_steps=sweep.options.max_steps or None)
-        except KeyboardInterrupt:
-            if "boundary" in record:
-                save(_Boundary(*record["boundary"]))
-            raise
-        except SimulationError as exc:
-            b = int(np.argmax(np.asarray(sh.to_host(runner.state.error)) != 0))
-            point = int(sh.pad_indices(points, layout.sizes[k])[b])
-            what = str(exc).removeprefix(f"scene {b}, ")
-            raise SweepError(f"grid point {point} ({sweep.label(point)}): {what}") from None
-        if jax.process_count() > 1:  # measure host copies: cheap next to the deposition
-            found = measure(runner.model, *sh.to_host((runner.params, runner.state)))
-        else:
-            found = measure(runner.model, runner.params, runner.state)
-        part = _host_results(runner, len(points), found)
-        with self.lock:
-            self.arrays.update({f"b{k}/{name}": v for name, v in part.items()})
-            meta["done"].append(k)
-            meta["wall_seconds"] += runner.wall_seconds
-            meta["slot_steps"] += int(layout.sizes[k] * runner.model.n_slots
-                                      * int(np.max(part["steps"])))
-            if layout.batching == "grid":  # later batches start at the capacity grown to
-                meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
-                self.model = self.model.with_capacity(*meta["capacity"])
-            if sh.is_writer():
-                _write_parts(self.ppath, meta, self.arrays)
-                checkpoint.maybe_remove(cpath)
-            self.last_state = runner.state
-
-    def concurrently(self, todo: list, cpath: str, devices: list):
-        """Batches ``todo`` as a queue served by one thread per device (CPU
-        workers: each integrates its batch on its own core), costliest first."""
-        import concurrent.futures as cf
-        import queue
-
-        order = sorted(todo, key=lambda k: -self._cost(k))
-        jobs = queue.Queue()
-        for k in order:
-            jobs.put(k)
-
-        def worker(device):
-            while not self.stop.is_set():
-                try:
-                    k = jobs.get_nowait()
-                except queue.Empty:
-                    return
-                self.batch(k, f"{cpath}.b{k}", None, device)
-
-        if len(devices) == 1:  # resumed where there is one device
-            for k in order:
-                self.batch(k, f"{cpath}.b{k}", None, None)
-            return
-        pool = cf.ThreadPoolExecutor(max_workers=len(devices))
-        futures = [pool.submit(worker, d) for d in devices]
-        try:
-            errors = []
-            pending = set(futures)
-            while pending:
-                # wake twice a second: a SIGINT delivered to another thread is handled
-                # (raised here) only when this thread runs Python again
-                done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
-                for f in done:
-                    exc = f.exception()
-                    if exc is not None and not isinstance(exc, _Stop):
-                        errors.append(exc)
-                        self.stop.set()
-            if errors:
-                raise errors[0]
-        except KeyboardInterrupt:
-            self.stop.set()  # every worker checkpoints at its next chunk boundary
-            cf.wait(futures)
-            raise
-        finally:
-            pool.shutdown(wait=True)
-
-    def _cost(self, k: int) -> float:
-        """Relative cost of batch ``k``: work per step (batch x slots x K) times
-        the grains fed (a deposition's length grows with them)."""
-        from . import sharding as sh
-
-        shapes = [sh.own_shapes(self.sweep.scenes[i]) for i in self.layout.batches[k]]
-        return self.layout.sizes[k] * max(n * capacity for n, capacity, _ in shapes) * max(
-            self.sweep.scenes[i].n_grains for i in self.layout.batches[k])
-
-
-@dataclass
-class _Boundary:
-    """What checkpoint.save reads from a runner."""
-
-    model: object
-    params: object
-    state: object
-    wall_seconds: float
-    reallocations: int
-
-
 def _assemble(arrays: dict, layout: Layout) -> dict:
     """One row per grid point, in grid order, from the batches' rows."""
     import numpy as np
 
-    names = sorted({k.split("/", 1)[1] for k in arrays})
+    names = sorted({k.split("/", 1)[1] for k in arrays} - {""})
     order = np.argsort(np.concatenate([np.asarray(b, int) for b in layout.batches]))
     data = {}
+    if any(name.startswith("frames/") for name in names):
+        from .frames import concatenate
+
+        parts = [{n[len("frames/"):]: arrays[f"b{k}/{n}"] for n in names
+                  if n.startswith("frames/")} for k in range(len(layout.batches))]
+        data.update({"frames/" + n: v for n, v in concatenate(parts, order).items()})
+        names = [n for n in names if not n.startswith("frames/")]
     for name in names:
         parts = [arrays[f"b{k}/{name}"] for k in range(len(layout.batches))]
         if name.endswith(("_depth", "_bins")):
@@ -396,12 +208,14 @@ def _write(path: str, sweep: Sweep, data: dict, wall_seconds: float):
     from .io import write_result
 
     measurements = {k.split("/", 1)[1]: v for k, v in data.items() if k.startswith("measure/")}
+    frames = {k.split("/", 1)[1]: v for k, v in data.items() if k.startswith("frames/")}
     write_result(
         path, config=sweep.text, aspect=[s.aspect_ratio for s in sweep.scenes],
         bond=[s.bond_number for s in sweep.scenes], position=data["state/position"],
         angle=data["state/angle"], active=data["state/active"], relaxed=data["relaxed"],
         steps=data["steps"], dt=data["dt"], wall_seconds=wall_seconds,
-        width=[s.width for s in sweep.scenes], measurements=measurements)
+        width=[s.width for s in sweep.scenes], measurements=measurements,
+        frames=frames or None)
 
 
 def _write_kept(path: str, ppath: str, sweep: Sweep, data: dict, wall_seconds: float):

@@ -13,6 +13,7 @@ A sweep file::
     n_grains = ...
     [sweep]            # optional run options (SweepOptions)
     max_batch = 0
+    frames = 0         # snapshots per point (jaxdem.frames)
 
 Running a sweep is :mod:`jaxdem.sweep`.
 """
@@ -58,6 +59,8 @@ class SweepOptions:
     memory_fraction: share of the available memory a batch may use.
     max_steps: stop a batch after this many steps (0: run until every point has
         relaxed or used its relaxation time); unfinished points say ``relaxed = false``.
+    frames: snapshots kept per point, evenly spaced in simulated time, the last
+        its final state (:mod:`jaxdem.frames`); 0 keeps none.
     """
 
     max_batch: int = 0
@@ -67,13 +70,14 @@ class SweepOptions:
     max_steps: int = 0
     batching: str = "auto"
     workers: int = 0
+    frames: int = 0
 
     def __post_init__(self):
         from .sharding import BATCHING
 
         if self.batching not in BATCHING:
             raise ConfigError(f"batching: one of {', '.join(BATCHING)}, got {self.batching!r}")
-        for name in ("max_batch", "chunk_steps", "max_steps", "workers"):
+        for name in ("max_batch", "chunk_steps", "max_steps", "workers", "frames"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.memory_fraction <= 1.0:
