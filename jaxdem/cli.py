@@ -42,7 +42,7 @@ else:  # pragma: no cover
 
 ALIASES = {"aspect_ratio": "--aspect", "bond_number": "--bond", "n_grains": "--particles"}
 DISPATCHED = {"sweep": "jaxdem.sweep", "calibrate": "jaxdem.calibrate",
-              "export": "jaxdem.export"}
+              "export": "jaxdem.export", "report": "jaxdem.report"}
 
 
 class UsageError(Exception):
