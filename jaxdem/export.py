@@ -68,7 +68,7 @@ def scene_view(data: dict, point: int) -> dict:
     """Frames of ``point`` with the rod dimensions and the box [w].
 
     Returns ``{"frames": [...], "half_length": a, "radius": r, "box": (W, L_y),
-    "aspect": d}``; ``L_y`` is 1.1 times the highest grain top over the frames
+    "aspect": d, "bond": Bo_g}``; ``L_y`` is 1.1 times the highest grain top over the frames
     (at least ``W / 2``).
     """
     from .frames import scene_frames
@@ -79,7 +79,8 @@ def scene_view(data: dict, point: int) -> dict:
     a, r = 0.5 * (aspect - 1.0), 0.5
     top = max([float(np.max(f["position"][f["active"], 1])) for f in frames
                if np.any(f["active"])] + [0.0]) + a + r
-    return {"frames": frames, "half_length": a, "radius": r, "aspect": aspect,
+    bond = float(np.asarray(data["bond"]).reshape(-1)[point])
+    return {"frames": frames, "half_length": a, "radius": r, "aspect": aspect, "bond": bond,
             "box": (box_w, max(1.1 * top, 0.5 * box_w))}
 
 

@@ -7,17 +7,26 @@ snapshots of every scene, evenly spaced in simulated time, each with its grains
 
 Schedule. Frames land on chunk boundaries: the runner never shortens a chunk
 for a frame, because every chunk length is a program of its own (a shortened
-chunk would compile anew). Scene ``b`` takes frame ``j = 1 .. K-1`` at step
-``j * every_b`` and its final state is always frame ``K`` (the last), with
+chunk would compile anew). Scene ``b`` holds at most ``K`` frames: one at
+every step that is a multiple of ``every_b``, and its final state, always the
+last frame, with
 
-    every_b = chunk_steps * ceil(H_b / (K * chunk_steps)),
+    every_b = chunk_steps * ceil(H_b / (K * chunk_steps))
 
-``H_b`` the most steps the scene can run: its feed at the nominal rate plus
-``max_relax_time`` (:func:`horizon`), or a step limit when the run has one.
+at the start, ``H_b`` the most steps the scene is expected to run: its feed at
+the nominal rate plus ``max_relax_time`` (:func:`horizon`), or a step limit
+when the run has one. When ``K`` frames are held and another is due, or the
+run ends off the schedule (it outlasts its horizon: insertions delayed for
+want of room), every other frame is dropped and ``every_b`` doubles, so the
+frames stay evenly spaced.
 So a run that lasts ``K * every_b`` steps has ``K`` frames exactly evenly
-spaced, ending on its final state; a deposition that relaxes sooner has fewer
-frames (at the same spacing), the last one still its final state. ``K = 1``
-keeps the final state only (with its contacts: what force-chain figures need).
+spaced, ending on its final state; a longer one keeps at least about ``K / 2``
+at the doubled spacing; one that relaxes sooner has fewer at the first
+spacing. In every case the frames are evenly spaced in simulated time except
+the last gap (to the final state), which is shorter than ``every_b``.
+``K = 1`` keeps the final state only (with its contacts: what force-chain
+figures need). The schedule depends on the step alone, so a resumed run takes
+the frames an uninterrupted one takes.
 
 Memory. A frame is computed on the device by one small jitted function of the
 state (:func:`frame_fields`), copied to the host and kept there as numpy
@@ -207,11 +216,22 @@ class Recorder:
 
         steps = np.asarray(to_host(runner.state.step)).reshape(-1)
         done = np.asarray(to_host(runner.state.feed.done)).reshape(-1)
-        due = [b for b in range(self.n_scenes) if not done[b] and steps[b] > 0
-               and steps[b] % self.every[b] == 0 and len(self.frames[b]) < self.count - 1
-               and self._last_step(b) < steps[b]]
+        due = []
+        for b in range(self.n_scenes):
+            if done[b] or steps[b] <= 0 or self._last_step(b) >= steps[b] \
+                    or steps[b] % self.every[b]:
+                continue
+            while len(self.frames[b]) >= self.count:
+                self._thin(b)  # the run outlasts its horizon: halve the frame rate
+            if steps[b] % self.every[b] == 0:
+                due.append(b)
         if due:
             self._take(runner, due)
+
+    def _thin(self, b: int):
+        """Keep the frames at multiples of twice the spacing, and double it."""
+        self.every[b] *= 2
+        self.frames[b] = [f for f in self.frames[b] if f["step"] % self.every[b] == 0]
 
     def finish(self, runner):
         """Append every scene's final state as its last frame (unless it is one)."""
@@ -219,6 +239,9 @@ class Recorder:
 
         steps = np.asarray(to_host(runner.state.step)).reshape(-1)
         todo = [b for b in range(self.n_scenes) if self._last_step(b) != steps[b]]
+        for b in todo:
+            while len(self.frames[b]) >= self.count:
+                self._thin(b)
         if todo:
             self._take(runner, todo)
 

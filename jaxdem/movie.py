@@ -55,8 +55,9 @@ def render(view: dict, frames: list, j: int, values, clim, cmap, label, size) ->
     f = frames[j]
     act = np.asarray(f["active"], bool)
     box_w, box_h = view["box"]
-    fig = Figure(figsize=(size[0] / DPI, size[1] / DPI), dpi=DPI, layout="constrained")
-    ax = fig.add_subplot()
+    fig = Figure(figsize=(size[0] / DPI, size[1] / DPI), dpi=DPI)
+    ax = fig.add_axes([0.1, 0.1, 0.68, 0.82])  # equal aspect: the box is centred in it
+    cax = fig.add_axes([0.84, 0.15, 0.03, 0.7])
     polys = stadium_polygons(np.asarray(f["position"])[act], np.asarray(f["angle"])[act],
                              np.full(int(act.sum()), view["half_length"]), view["radius"])
     coll = PolyCollection(polys, array=values[j], cmap=cmap, clim=clim, edgecolors="k",
@@ -69,8 +70,8 @@ def render(view: dict, frames: list, j: int, values, clim, cmap, label, size) ->
     ax.set_xlabel(r"$x$ [$w$]")
     ax.set_ylabel(r"$y$ [$w$]")
     ax.set_title(f"t = {f['time']:.4f} s    {int(act.sum())} grains    "
-                 rf"$d = {view['aspect']:g}$", fontsize=10)
-    fig.colorbar(coll, ax=ax, shrink=0.8, label=label)
+                 rf"$d = {view['aspect']:g}$, $Bo_g = {view['bond']:g}$", fontsize=10)
+    fig.colorbar(coll, cax=cax, label=label)
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     image = np.asarray(canvas.buffer_rgba())[..., :3]

@@ -3,8 +3,8 @@
 - ``fig6_force_chains.png`` (needs frames, :mod:`jaxdem.frames`: the last frame of
   each point carries its contacts): every contact drawn as segments from its
   contact point to the centres of the grains it joins (one segment for a wall
-  contact), line width proportional to the normal force (one scale for the
-  whole figure: :data:`MAX_WIDTH` points for the largest force), compression in
+  contact), line width proportional to the normal force (one scale per panel,
+  :data:`MAX_WIDTH` points for its largest force, stated in its title), compression in
   black, cohesive tension in red; grains in light grey beneath. One row per
   ``d``, the smallest and the largest ``Bo_g`` of that ``d`` side by side
   (``Bo_g = 0`` and ``10^4`` in the paper's grid).
@@ -91,8 +91,6 @@ def force_chain_figure(data: dict, frames: list) -> Figure:
         pick = [rows[np.argmin(bond[rows])], rows[np.argmax(bond[rows])]]
         columns.append(sorted(set(pick), key=lambda b: bond[b]))
     n_col = max(len(c) for c in columns)
-    scale = max([float(np.max(np.abs(f["contact_force"]))) for f in frames
-                 if np.size(f["contact_force"])] + [0.0])
     fig = Figure(figsize=(4.2 * n_col + 0.4, 3.0 * len(ds) + 0.8), layout="constrained")
     axes = fig.subplots(len(ds), n_col, squeeze=False)
     for r, (d, picks) in enumerate(zip(ds, columns)):
@@ -102,14 +100,15 @@ def force_chain_figure(data: dict, frames: list) -> Figure:
                 ax.set_visible(False)
                 continue
             b = picks[c]
+            force = np.abs(np.asarray(frames[b]["contact_force"], float))
+            scale = float(force.max()) if force.size else 0.0
             draw_chains(ax, frames[b], 0.5 * (d - 1.0), float(box[b]), scale)
-            n_contacts = int(np.size(frames[b]["contact_force"]))
-            ax.set_title(rf"$d = {d:g}$, $Bo_g = {_bond_text(bond[b])}$ ({n_contacts} contacts)",
-                         fontsize=9)
+            ax.set_title(rf"$d = {d:g}$, $Bo_g = {_bond_text(bond[b])}$: {force.size} contacts, "
+                         f"{MAX_WIDTH:g} pt = {scale:.2g} N", fontsize=8)
             ax.set_xlabel(r"$x$ [$w$]")
         axes[r][0].set_ylabel(r"$y$ [$w$]")
-    fig.suptitle(f"Normal contact forces (line width; {MAX_WIDTH:g} pt = {scale:.3g} N; "
-                 "red: cohesive tension)", fontsize=10)
+    fig.suptitle("Normal contact forces: line width, from each contact point to the grain "
+                 "centres (black: compression, red: cohesive tension)", fontsize=9)
     return fig
 
 

@@ -39,6 +39,15 @@ def test_k_frames_evenly_spaced_the_last_the_final_state():
     assert p["position"].shape == (1, 4, TINY.n_grains, 2)
 
 
+def test_a_run_longer_than_its_horizon_thins_its_frames_evenly():
+    runner = Runner.from_simulation(prepare_deposition(TINY), chunk_steps=TINY.chunk_steps)
+    runner.frames = frames.Recorder(4, [200], np.asarray(runner.params.dt), [TINY.width])
+    runner.run_deposition(max_steps=1200)
+    p = runner.frames.packed()
+    # 200, 400, 600 held; at 800 every other is dropped and the spacing doubles
+    assert p["step"][0].tolist() == [400, 800, 1200] and p["every"].tolist() == [400]
+
+
 def test_spacing_is_whole_chunks_over_the_horizon():
     assert frames.spacing([2141], 4, 200).tolist() == [600]  # ceil(2141 / 800) chunks
     assert frames.spacing([100], 10, 200).tolist() == [200]  # at least one chunk
