@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     dep = sub.add_parser("deposit", help="run one deposition and write an HDF5 result")
     dep.add_argument("--out", required=True, help="result file (HDF5)")
     dep.add_argument("--config", help="scene TOML file (flat table of Scene fields)")
+    dep.add_argument("--preset", choices=("fast", "paper"), default=None,
+                     help="the protocol the scene starts from (default fast: the paper's "
+                     "contact softened with its restitution kept; paper: the paper's exact "
+                     "parameters); --config and the scene options override it")
     dep.add_argument("--resume", action="store_true",
                      help="continue from the checkpoint OUT.ckpt (same configuration)")
     dep.add_argument("--keep-checkpoint", action="store_true",
@@ -142,8 +146,11 @@ def _parse_value(field, raw):
 
 
 def scene_from_args(args) -> Scene:
-    """The scene from ``--config`` (if any) overridden by the scene options."""
-    data = {}
+    """The scene: the preset (``--preset``, else the config's ``preset`` key, else
+    ``"fast"``), overridden by ``--config`` (if any), overridden by the scene options."""
+    from .protocol.presets import preset_fields
+
+    data, preset = {}, getattr(args, "preset", None)
     if args.config:
         try:
             with open(args.config, "rb") as fh:
@@ -152,7 +159,10 @@ def scene_from_args(args) -> Scene:
             raise ConfigError(f"config: cannot read {args.config}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config: {args.config} is not valid TOML: {exc}") from None
+        named = data.pop("preset", None)
+        preset = preset or named
         data = coerce_fields(Scene, data, args.config)
+    data = {**preset_fields(preset or "fast"), **data}
     for f in dataclasses.fields(Scene):
         raw = getattr(args, f.name)
         if raw is not None:
@@ -268,6 +278,12 @@ def deposit(args) -> int:
     from .runner import Runner, progress_bar
 
     ts = time_step(scene)
+    if not args.resume:
+        from .protocol.presets import projection
+
+        plan = projection(scene)
+        print(f"projected: at most {plan.steps:,} steps ({plan.simulated:.3g} s simulated at dt = "
+              f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores", file=sys.stderr)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
     recorder = None  # the run's frames (jaxdem.frames), set below
@@ -330,6 +346,17 @@ def deposit(args) -> int:
           f"{runner.wall_seconds:.1f} s integrating, {time.perf_counter() - t_start:.1f} s "
           f"this session); wrote {args.out}")
     return status
+
+
+def _duration(seconds: float) -> str:
+    """``"40 s"``, ``"12 min"``, ``"3.1 h"``, ``"165 days"``."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 172800:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.0f} days"
 
 
 def _positive(x):

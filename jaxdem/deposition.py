@@ -112,9 +112,11 @@ def progress(params: Params, state: SimState) -> SimState:
     over the feeding steps alone would be dominated by the first, slow grains
     when the feed is fast). Relaxed means static: fed, every grain touching
     something (the last one has landed), the mean kinetic energy below
-    ``relax_threshold`` times that reference, and no grain with a net force
-    above ``relax_force`` of its weight (``RELAX_FORCE``, or what float32 can
-    resolve: :func:`jaxdem.scales.relax_force`).
+    ``relax_threshold`` times that reference (the paper's criterion), and no
+    grain with a net force above ``relax_force`` of its weight (``RELAX_FORCE``,
+    or what float32 can resolve: :func:`jaxdem.scales.relax_force`). Settled is
+    the same with ``quench_threshold`` for the kinetic energy and no force
+    test; it stays set once met and switches the quench on (:func:`quenched`).
     """
     feed = state.feed
     ke = state.kinetic_energy
@@ -125,11 +127,23 @@ def progress(params: Params, state: SimState) -> SimState:
     g = state.grains
     landed = jnp.all(~g.active | (state.touching > 0))
     balanced = state.force_residual < params.relax_force
+    settled = (~feeding) & landed & (ke < params.quench_threshold * reference)
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
+    first = settled & ~feed.settled
     feed = feed.replace(ke_reference=reference, feed_end_step=feed_end,
-                        relaxed=feed.relaxed | relaxed, done=feed.done | relaxed | out_of_time)
+                        settled=feed.settled | settled,
+                        settle_step=jnp.where(first, state.step, feed.settle_step),
+                        relaxed=feed.relaxed | relaxed,
+                        done=feed.done | relaxed | out_of_time)
     return state.replace(feed=feed)
+
+
+def quenched(params: Params, state: SimState) -> Params:
+    """The contact damping of this step: ``quench_damping`` times the scene's once
+    the deposit has settled (:attr:`Feed.settled`), the scene's before."""
+    boost = jnp.where(state.feed.settled, params.quench_damping, 1.0)
+    return params.replace(gamma_n=params.gamma_n * boost, gamma_t=params.gamma_t * boost)
 
 
 def empty_feed(seed: int) -> Feed:
@@ -139,6 +153,8 @@ def empty_feed(seed: int) -> Feed:
         next_insert=jnp.array(0, jnp.int32),
         ke_reference=jnp.array(0.0),
         feed_end_step=jnp.array(-1, jnp.int32),
+        settled=jnp.array(False),
+        settle_step=jnp.array(-1, jnp.int32),
         relaxed=jnp.array(False),
         done=jnp.array(False),
     )

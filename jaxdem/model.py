@@ -112,6 +112,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
+        quench_damping=f(scene.quench_damping), quench_threshold=f(scene.quench_threshold),
     )
 
 
@@ -150,6 +151,7 @@ def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gr
         friction=scene.mu > 0 and scene.kt_over_kn > 0,
         damping=scene.gamma_t > 0 and scene.gamma_n_over_gamma_t > 0,
         gravity=gravity and scene.gravity > 0, deposition=deposition, insertion=scene.insertion,
+        quench=deposition and scene.quench_damping != 1.0 and scene.gamma_t > 0,
     )
 
 
@@ -208,6 +210,7 @@ def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
         friction=any(m.friction for m in models),
         damping=any(m.damping for m in models),
         gravity=any(m.gravity for m in models),
+        quench=any(m.quench for m in models),
     )
     sims = [_deposition_state(sc, model, p) for sc, (_, p) in zip(scenes, parts)]
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.params for s in sims])

@@ -62,6 +62,16 @@ class Scene:
         relax_threshold: relaxed when mean kinetic energy < threshold x its
             value during feeding (the largest mean kinetic energy of the run).
         max_relax_time: simulated time allowed for relaxation after feeding [s].
+        quench_damping: once the deposit has settled (fed, every grain touching,
+            kinetic energy below ``quench_threshold`` of its peak), the contact
+            damping rates are multiplied by this factor (>= 1): a nearly elastic
+            pile (the paper's restitution, 0.99) otherwise keeps a few rods rocking
+            and vibrations that take longer to decay than the whole deposition.
+            Contact damping acts on relative velocities at contacts only: a rod
+            still toppling is not held back as a drag on every grain would be.
+            1 (default, the paper's protocol): no quench.
+        quench_threshold: kinetic energy (fraction of its peak) below which the
+            quench starts; it must be above ``relax_threshold``.
         seed: PRNG seed; the same seed reproduces a run exactly.
     Numerics:
         integrator: ``"verlet"`` (velocity Verlet) or ``"gear"`` (fifth-order
@@ -98,6 +108,8 @@ class Scene:
     insert_speed: float = 0.1
     relax_threshold: float = 1e-6
     max_relax_time: float = 1.0
+    quench_damping: float = 1.0
+    quench_threshold: float = 1e-3
     seed: int = 0
     integrator: str = "verlet"
     dt: float = 0.0
@@ -220,6 +232,11 @@ def _validate(s: Scene):
                  "box_height", "feed_rate", "insert_speed", "max_relax_time", "dt",
                  "checkpoint_seconds"):
         _require(getattr(s, name) >= 0.0, f"{name}: must be >= 0, got {getattr(s, name)}")
+    _require(s.quench_damping >= 1.0, f"quench_damping: must be >= 1, got {s.quench_damping}")
+    _require(s.quench_threshold > 0.0, f"quench_threshold: must be > 0, got {s.quench_threshold}")
+    _require(s.quench_damping == 1.0 or s.quench_threshold > s.relax_threshold,
+             f"quench_threshold: must be above relax_threshold ({s.relax_threshold}), "
+             f"got {s.quench_threshold}")
     _require(s.drop_height > 0.0, f"drop_height: must be > 0, got {s.drop_height}")
     _require(s.box_width_factor * s.aspect_ratio > s.aspect_ratio + 1.0,
              f"box_width_factor: box narrower than a grain ({s.box_width_factor} x d)")

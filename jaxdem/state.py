@@ -35,6 +35,7 @@ class Model:
     deposition: bool = False  # grains are inserted during the run
     insertion: str = "top"
     insert_candidates: int = 8  # random x tried per insertion
+    quench: bool = False  # contact damping raised once settled (Scene.quench_damping)
 
     def with_capacity(self, capacity=None, cell_capacity=None) -> "Model":
         return dataclasses.replace(
@@ -79,6 +80,8 @@ class Params:
     relax_threshold: jnp.ndarray  # fraction of the feeding kinetic energy
     relax_force: jnp.ndarray  # largest net force of a relaxed grain, in its weight
     relax_steps: jnp.ndarray  # int32, steps allowed after feeding
+    quench_damping: jnp.ndarray  # factor on gamma_n, gamma_t once settled (1: none)
+    quench_threshold: jnp.ndarray  # settled below this fraction of the peak kinetic energy
 
 
 @pytree_dataclass
@@ -124,7 +127,9 @@ class Feed:
     next_insert: jnp.ndarray  # int32, step of the next insertion attempt
     ke_reference: jnp.ndarray  # largest mean kinetic energy seen [kg w^2/s^2]
     feed_end_step: jnp.ndarray  # int32, step at which feeding finished (-1 before)
-    relaxed: jnp.ndarray  # bool
+    settled: jnp.ndarray  # bool, fed, landed, kinetic energy below quench_threshold (the quench is on)
+    settle_step: jnp.ndarray  # int32, step at which it was first settled (-1 before)
+    relaxed: jnp.ndarray  # bool, fed, landed, kinetic energy below relax_threshold, static
     done: jnp.ndarray  # bool, relaxed or out of relaxation steps
 
 

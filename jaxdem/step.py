@@ -63,6 +63,8 @@ def make_step(model: Model):
         TRACES[model] += 1
         start = state
         contacts = state.contacts
+        if model.quench:
+            params = deposition.quenched(params, state)
 
         def force_fn(grains):
             f = system_forces(model, params, grains, contacts)

@@ -393,7 +393,20 @@ def main(argv=None) -> int:
             signal.signal(signal.SIGTERM, previous)
     if jax.process_index() == 0:
         print(summary(sweep, result))
+        _report(args.out)
     return 0
+
+
+def _report(path: str):
+    """The paper's findings on the written result (``jaxdem report``); a failure to
+    read it back is one line, the sweep has succeeded."""
+    from .report import print_report
+
+    print()
+    try:
+        print_report(path)
+    except Exception as exc:  # the result is written; the report is a reading of it
+        print(f"jaxdem sweep: wrote {path}, but cannot report on it ({exc})", file=sys.stderr)
 
 
 def summary(sweep: Sweep, result: SweepResult) -> str:

@@ -4,6 +4,8 @@ tables of a TOML sweep, parsed and checked into a :class:`Sweep` of scenes.
 A sweep file::
 
     [scene]            # Scene fields shared by every point (jaxdem.scene.Scene)
+    preset = "fast"    # optional: start from a preset (jaxdem.protocol.presets),
+                       # else from Scene(); the fields below and the grid override it
     n_grains = 300
     [grid]             # lists; the grid is their Cartesian product, first key slowest
     aspect_ratio = [2, 3, 5, 10]
@@ -140,20 +142,35 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
             raise ConfigError(f"{where}: unknown key '{key}' (tables are [scene], [grid], [sweep])")
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: '{key}' must be a table [{key}]")
-    shared = coerce_fields(Scene, data.get("scene", {}), f"{where} [scene]")
+    table = dict(data.get("scene", {}))
+    base = _preset(table.pop("preset", None), where)
+    shared = coerce_fields(Scene, table, f"{where} [scene]")
     options = SweepOptions(**coerce_fields(SweepOptions, data.get("sweep", {}), f"{where} [sweep]"))
     axes = _parse_grid(data.get("grid", {}), shared, where)
     grid = {k: v for axis in axes for k, v in axis.items()}
+    shared = {**base, **shared}
     scenes = []
     for point in grid_points(axes):
         try:
-            scenes.append(Scene(**shared, **point))
+            scenes.append(Scene(**{**shared, **point}))
         except ConfigError as exc:
             desc = ", ".join(f"{k}={v!r}" for k, v in point.items())
             raise ConfigError(f"{where}: grid point ({desc}): {exc}") from None
     sweep = Sweep(tuple(scenes), grid, shared, options, text, where)
     _check_points(sweep)
     return sweep
+
+
+def _preset(name, where: str) -> dict:
+    """The fields of ``[scene] preset`` (``jaxdem.protocol.presets``); none without one
+    (the points then start from ``Scene()``, the paper's parameters in float32)."""
+    if name is None:
+        return {}
+    from .protocol.presets import PRESETS, preset_fields
+
+    if name not in PRESETS:
+        raise ConfigError(f"{where} [scene]: preset: expected one of {tuple(PRESETS)}, got {name!r}")
+    return preset_fields(name)
 
 
 def _parse_grid(table: dict, shared: dict, where: str) -> list:

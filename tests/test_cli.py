@@ -13,14 +13,16 @@ import pytest
 from jaxdem import checkpoint, cli, io
 from jaxdem import model as model_module
 from jaxdem.model import prepare_deposition
+from jaxdem.protocol.presets import preset_scene
 from jaxdem.runner import Runner
 from jaxdem.scene import ConfigError, Scene
 
 TINY_ARGS = ["--aspect", "2", "--bond", "0", "--particles", "8", "--seed", "3",
              "--insertion", "surface", "--drop-height", "2", "--feed-rate", "3000", "--k-n", "100",
              "--max-relax-time", "0.002", "--chunk-steps", "200"]
-TINY = Scene(n_grains=8, aspect_ratio=2.0, insertion="surface", drop_height=2.0, feed_rate=3000.0,
-             k_n=1e2, max_relax_time=0.002, chunk_steps=200, seed=3)
+# the command line starts from the fast preset
+TINY = preset_scene("fast", n_grains=8, aspect_ratio=2.0, insertion="surface", drop_height=2.0,
+                    feed_rate=3000.0, k_n=1e2, max_relax_time=0.002, chunk_steps=200, seed=3)
 
 
 @pytest.fixture
@@ -59,7 +61,7 @@ BAD = [
     (["--k-n", "stiff"], "k_n"),
     (["--dtype", "float16"], "dtype"),
     (["--integrator", "euler"], "integrator"),
-    (["--particles", "30000"], "dtype"),  # float32 cannot resolve overlaps that high
+    (["--particles", "30000", "--dtype", "float32"], "dtype"),  # float32 cannot resolve that high
     (["--config", "{dir}/unknown.toml"], "unknown key 'colour'"),
     (["--config", "{dir}/wrongtype.toml"], "mu"),
     (["--config", "{dir}/broken.toml"], "not valid TOML"),
@@ -147,8 +149,9 @@ def test_every_scene_field_has_an_option():
     scene = cli.scene_from_args(cli.build_parser().parse_args(
         ["deposit", "--out", "x.h5", "--aspect", "5", "--no-wall-cohesion", "--n-grains", "12",
          "--dt", "1e-6", "--insertion", "surface"]))
-    assert scene == Scene(aspect_ratio=5.0, wall_cohesion=False, n_grains=12, dt=1e-6,
-                          insertion="surface")
+    # no --preset: the fast protocol's fields, overridden by the options
+    assert scene == preset_scene("fast", aspect_ratio=5.0, wall_cohesion=False, n_grains=12,
+                                 dt=1e-6, insertion="surface")
     dests = {a.dest for a in cli.build_parser()._subparsers._group_actions[0].choices[
         "deposit"]._actions}
     assert {f for f in Scene.__dataclass_fields__} <= dests

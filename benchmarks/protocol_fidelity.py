@@ -1,0 +1,280 @@
+"""Protocol fidelity: what each trade of a cheap protocol does to the paper's observables.
+
+    python benchmarks/protocol_fidelity.py run --rows paper,fast --jobs 2
+    python benchmarks/protocol_fidelity.py table        # markdown table + figure
+
+Every run is one ``jaxdem deposit`` (its own checkpoints and ``--resume``), its
+result ``OUT/<row>/d<d>_bo<Bo>_s<seed>.h5`` and a sidecar ``.json`` with the wall
+time of the whole command. A run whose result exists is skipped, a run with a
+checkpoint resumes: the command can be stopped and restarted at any time, and the
+table is built from whatever has finished. ``--jobs 2`` runs two depositions at
+once, each pinned to one core.
+
+The reference row ``paper`` is the paper's contact (Hertz ``k_n = 1e3`` N/m^1.5,
+``k_t / k_n = 0.1``, ``gamma_t = 1e2`` 1/s, ``gamma_n / gamma_t = 3``, ``mu = 0.5``,
+``d_c = 1e-4 w``, velocity Verlet at ``dt = t_c / 20``, float64) and its insertion
+(grains released at the top of the box: they reach the pile at 3-4 m/s, as in the
+paper), relaxed to 1e-6 of the peak kinetic energy and static, on scenes small
+enough for two cores: ``W = 8 d``, 200 grains at d = 2 and 300 at d = 10 (piles
+12-14 w deep in lengths at d = 2, 4-5 at d = 10). Two things are not the paper's even
+here, and are rows of their own: the feed (as fast as the room check allows, not
+the paper's "very low" rate: its own would take 10^7 steps per run) and the box
+and pile size. Each other row changes one thing (``ROWS``).
+
+Observables per run (``measure/``): bulk volume fraction, ``S = <cos 2 theta>``,
+``f(theta)``, share of stressed grains whose major principal stress lies within
+30 degrees of the vertical, mean coordination; with seed scatter (standard
+deviation over seeds) in the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+from jaxdem.protocol.similarity import soften  # noqa: E402
+from jaxdem.scene import Scene  # noqa: E402
+
+OUT = os.path.join(HERE, "results", "fidelity")
+POINTS = [(2.0, 0.0), (2.0, 1e4), (10.0, 0.0), (10.0, 1e4)]
+GRAINS = {2.0: 120, 3.0: 170, 5.0: 220, 10.0: 300}
+SEEDS = (1, 2, 3)
+
+# the paper's contact and insertion on a small scene (see the module docstring)
+PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0, mu=0.5,
+             cohesion_range=1e-4, dt_fraction=20.0, integrator="verlet", dtype="float64",
+             box_width_factor=8.0, insertion="top", feed_rate=5000.0,
+             relax_threshold=1e-6, max_relax_time=0.4, quench_damping=100.0, chunk_steps=4000,
+             checkpoint_seconds=120.0)
+SOFT = 50.0  # the fast protocol's softening: k_n = 20 N/m^1.5, contacts 4.8x longer
+
+
+def _fast(**changes):
+    """The fast protocol's contact (the paper's softened by SOFT, restitution kept)."""
+    def build(scene: Scene) -> Scene:
+        return soften(scene, SOFT).replace(**changes)
+    return build
+
+
+def _paper(**changes):
+    return lambda scene: scene.replace(**changes)
+
+
+# name -> (what it changes, scene transform applied to the reference scene)
+ROWS = {
+    "paper": ("reference: the paper's contact, released at the top of the box", _paper()),
+    "fast": (f"k_n / {SOFT:g}, damping / {SOFT:g}^0.4 (restitution kept)", _fast()),
+    "fast-noquench": ("fast, no quench: the vibrations decay by contact damping alone",
+                      _fast(quench_damping=1.0)),
+    "fast-unscaled": (f"k_n / {SOFT:g}, damping kept (restitution rises)",
+                      lambda s: soften(s, SOFT, scale_damping=False)),
+    "fast-damped": (f"k_n / {SOFT:g}, gamma_t = 3000 1/s (the old quick grid: e 0.4-0.8)",
+                    _fast(gamma_t=3000.0)),
+    "fast-surface2": ("fast, dropped 2 w above the surface (not from the top)",
+                      _fast(insertion="surface", drop_height=2.0)),
+    "fast-surface10": ("fast, dropped 10 w above the surface", _fast(insertion="surface",
+                                                                    drop_height=10.0)),
+    "fast-relax1e-4": ("fast, relaxed at 1e-4 of the peak kinetic energy",
+                       _fast(relax_threshold=1e-4)),
+    "fast-dt12": ("fast, dt = t_c / 12", _fast(dt_fraction=12.0)),
+    "soft10": ("k_n / 10, damping / 10^0.4", lambda s: soften(s, 10.0)),
+}
+
+
+def scene_for(row: str, d: float, bo: float, seed: int) -> Scene:
+    base = Scene(aspect_ratio=d, bond_number=bo, n_grains=GRAINS[d], seed=seed, **PAPER)
+    return ROWS[row][1](base)
+
+
+def run_name(d, bo, seed) -> str:
+    bond = "0" if bo == 0 else f"1e{int(round(np.log10(bo)))}"
+    return f"d{d:g}_bo{bond}_s{seed}"
+
+
+def _one(row: str, d: float, bo: float, seed: int, core, out_dir: str) -> str:
+    folder = os.path.join(out_dir, row)
+    os.makedirs(folder, exist_ok=True)
+    stem = os.path.join(folder, run_name(d, bo, seed))
+    result, config = stem + ".h5", stem + ".toml"
+    if os.path.exists(result) and os.path.exists(stem + ".json"):
+        return f"{row} {run_name(d, bo, seed)}: done before"
+    scene = scene_for(row, d, bo, seed)
+    with open(config, "w") as f:
+        f.write(scene.to_toml())
+    cmd = [sys.executable, "-m", "jaxdem", "deposit", "--config", config, "--out", result,
+           "--no-progress"]
+    if os.path.exists(result + ".ckpt"):
+        cmd.append("--resume")
+    if core is not None and _has_taskset():
+        cmd = ["taskset", "-c", str(core)] + cmd
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    previous = _sidecar(stem).get("wall_seconds_total", 0.0) if "--resume" in cmd else 0.0
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        with open(stem + ".partial.json", "w") as f:
+            json.dump(dict(wall_seconds_total=previous + wall), f)
+        return f"{row} {run_name(d, bo, seed)}: exit {proc.returncode}: {proc.stderr.strip()[-300:]}"
+    info = dict(row=row, aspect=d, bond=bo, seed=seed, wall_seconds_total=previous + wall,
+                cores=1 if core is not None else os.cpu_count(), log=proc.stdout.strip()[-400:])
+    tmp = stem + ".json.tmp"
+    with open(tmp, "w") as f:
+        json.dump(info, f, indent=1)
+    os.replace(tmp, stem + ".json")
+    return f"{row} {run_name(d, bo, seed)}: {wall:.0f} s: {proc.stdout.strip()[-200:]}"
+
+
+def _sidecar(stem: str) -> dict:
+    for path in (stem + ".json", stem + ".partial.json"):
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)
+    return {}
+
+
+def _has_taskset() -> bool:
+    from shutil import which
+
+    return which("taskset") is not None
+
+
+def run(rows, points, seeds, jobs: int, out_dir: str):
+    tasks = [(r, d, bo, s) for s in seeds for r in rows for d, bo in points]
+    # whole seeds first (a stopped run leaves complete sets), within a seed the
+    # references, then the costliest (d = 10, cohesive) so the tail is short
+    tasks.sort(key=lambda t: (t[3], t[0] != "paper", -t[1], -t[2]))
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(_one, *t, (i % jobs) if jobs > 1 else None, out_dir)
+                   for i, t in enumerate(tasks)]
+        for fut in futures:
+            print(fut.result(), flush=True)
+
+
+# ---- the table ------------------------------------------------------------------------
+
+
+def observables(path: str) -> dict:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        m = f["measure"]
+        hist = m["principal_hist"][0]
+        bins = m["principal_bins"][:]
+        centres = 0.5 * (bins[:-1] + bins[1:])
+        vertical = float(np.sum(hist[np.abs(centres - np.pi / 2) < np.pi / 6]) * (np.pi / len(hist)))
+        return dict(phi=float(m["packing_fraction"][0]), S=float(m["order"][0]),
+                    vertical=vertical, z=float(m["coordination"][0]),
+                    f_theta=m["orientation_hist"][0].tolist(),
+                    relaxed=bool(f["relaxed"][0]), steps=int(f["steps"][0]))
+
+
+def collect(out_dir: str) -> dict:
+    """{(row, d, bo): [per-seed observables with wall time]}"""
+    found = {}
+    for row in ROWS:
+        folder = os.path.join(out_dir, row)
+        if not os.path.isdir(folder):
+            continue
+        for name in sorted(os.listdir(folder)):
+            if not name.endswith(".json") or name.endswith(".partial.json"):
+                continue
+            with open(os.path.join(folder, name)) as f:
+                info = json.load(f)
+            obs = observables(os.path.join(folder, name[:-5] + ".h5"))
+            obs["wall"] = info["wall_seconds_total"]
+            found.setdefault((row, info["aspect"], info["bond"]), []).append(obs)
+    return found
+
+
+def _mean_sd(values) -> str:
+    v = np.asarray(values, float)
+    if len(v) == 1:
+        return f"{v[0]:.3f}"
+    return f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}"
+
+
+def table(found: dict) -> str:
+    lines = ["| row | what it changes | d | Bo_g | seeds | phi | S | vertical share | z | "
+             "relaxed | steps | wall per run [s] | cost vs paper |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    paper_wall = {(d, bo): np.mean([o["wall"] for o in runs])
+                  for (row, d, bo), runs in found.items() if row == "paper"}
+    for (row, d, bo), runs in sorted(found.items(), key=lambda kv: (list(ROWS).index(kv[0][0]),
+                                                                    kv[0][1], kv[0][2])):
+        wall = np.mean([o["wall"] for o in runs])
+        ratio = f"{wall / paper_wall[(d, bo)]:.2f}" if (d, bo) in paper_wall else "-"
+        bond = "0" if bo == 0 else f"1e{int(round(np.log10(bo)))}"
+        lines.append(
+            f"| {row} | {ROWS[row][0]} | {d:g} | {bond} | {len(runs)} | "
+            f"{_mean_sd([o['phi'] for o in runs])} | {_mean_sd([o['S'] for o in runs])} | "
+            f"{_mean_sd([o['vertical'] for o in runs])} | {_mean_sd([o['z'] for o in runs])} | "
+            f"{sum(o['relaxed'] for o in runs)}/{len(runs)} | "
+            f"{int(np.mean([o['steps'] for o in runs]))} | {wall:.0f} | {ratio} |")
+    return "\n".join(lines)
+
+
+def figure(found: dict, path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(POINTS), figsize=(4 * len(POINTS), 3.2), sharey=True)
+    for ax, (d, bo) in zip(axes, POINTS):
+        for row in ROWS:
+            runs = found.get((row, d, bo))
+            if not runs:
+                continue
+            f = np.mean([o["f_theta"] for o in runs], axis=0)
+            theta = (np.arange(len(f)) + 0.5) * np.pi / len(f)
+            ax.plot(theta, f, lw=2.5 if row == "paper" else 1.2,
+                    color="k" if row == "paper" else None, label=f"{row} ({len(runs)})")
+        ax.set_title(f"d = {d:g}, Bo_g = {bo:g}")
+        ax.set_xlabel("theta [rad]")
+    axes[0].set_ylabel("f(theta), mean over seeds")
+    axes[-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--rows", default="paper,fast")
+    r.add_argument("--points", default="all", help="all or indices into POINTS, e.g. 0,2")
+    r.add_argument("--seeds", default=",".join(map(str, SEEDS)))
+    r.add_argument("--jobs", type=int, default=1)
+    t = sub.add_parser("table")
+    for p in (r, t):
+        p.add_argument("--out", default=OUT)
+    args = parser.parse_args(argv)
+    if args.command == "run":
+        rows = args.rows.split(",")
+        for row in rows:
+            if row not in ROWS:
+                parser.error(f"--rows: unknown row {row!r} (known: {', '.join(ROWS)})")
+        points = POINTS if args.points == "all" else [POINTS[int(i)] for i in args.points.split(",")]
+        run(rows, points, [int(s) for s in args.seeds.split(",")], args.jobs, args.out)
+        return
+    found = collect(args.out)
+    text = table(found)
+    with open(os.path.join(args.out, "table.md"), "w") as f:
+        f.write(text + "\n")
+    figure(found, os.path.join(args.out, "orientation.png"))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

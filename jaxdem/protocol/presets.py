@@ -1,0 +1,87 @@
+"""Named protocols: the paper's parameters and the fast protocol that keeps their
+dimensionless groups, and what a run of each is projected to cost.
+
+``Scene()`` is the paper's contact and insertion (its field defaults). The fast
+protocol is the paper's contact softened 50 times by the similarity rules
+(:func:`jaxdem.protocol.similarity.soften`: ``k_n = 20`` N/m^1.5, damping rates
+divided by ``50^(2/5) = 4.78``, so the restitution of every impact is the
+paper's, 0.99+), grains released at the top of the box as in the paper, a box
+8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
+to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
+settled) until the pile is static. What each of these trades does to the
+paper's observables is measured in ``benchmarks/protocol_fidelity.py`` (the
+README's fidelity table).
+
+    preset_scene("fast", aspect_ratio=10.0, bond_number=1e4)
+    preset_scene("paper", n_grains=6000)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from ..scales import box_geometry, time_step
+from ..scene import ConfigError, Scene
+from .similarity import soften
+
+SOFTENING = 50.0  # the fast protocol's k_n = 1e3 / 50 = 20 N/m^1.5
+
+PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0,
+             cohesion_range=1e-4, gravity=10.0, box_width_factor=20.0, insertion="top",
+             feed_rate=0.0, relax_threshold=1e-6, max_relax_time=1.0, dt_fraction=20.0,
+             quench_damping=1.0, dtype="float64")
+
+
+def _fast() -> dict:
+    soft = soften(Scene(**PAPER), SOFTENING)
+    return dict(PAPER, k_n=soft.k_n, gamma_t=soft.gamma_t, box_width_factor=8.0,
+                feed_rate=5000.0, max_relax_time=0.4, quench_damping=100.0)
+
+
+PRESETS = {"paper": PAPER, "fast": _fast()}
+
+
+def preset_fields(name: str) -> dict:
+    """The Scene fields a preset sets (a copy)."""
+    if name not in PRESETS:
+        raise ConfigError(f"preset: expected one of {tuple(PRESETS)}, got {name!r}")
+    return dict(PRESETS[name])
+
+
+def preset_scene(name: str, **fields) -> Scene:
+    """A :class:`Scene` from a preset, ``fields`` overriding it."""
+    return Scene(**{**preset_fields(name), **fields})
+
+
+# ---- what a run costs ---------------------------------------------------------------
+
+# float64 rod-steps per second of one deposition on the 2-core machine the README
+# measures on (benchmarks/step.py: float32 0.6-0.86 M rod-steps/s over N = 1,000-6,000,
+# divided by the measured float64 cost 1.46x); float32 runs about 1.46x faster
+ROD_STEPS_PER_SECOND = 0.5e6
+_FLOAT32_GAIN = 1.46
+_ROOM_LIMITED_FEED = 250.0  # [grains/s] insertions the room check lets through in an 8 d box
+
+
+class Projection(NamedTuple):
+    steps: int  # projected steps to the end of relaxation
+    simulated: float  # [s] feed, fall and relaxation
+    wall: float  # [s] at ROD_STEPS_PER_SECOND (a projection, not a measurement)
+
+
+def projection(scene: Scene) -> Projection:
+    """Projected steps and wall time of one deposition: feeding at the scene's rate
+    (or the room-limited one, whichever is lower), the fall from the insertion band,
+    and the whole relaxation allowance ``max_relax_time`` (an upper bound)."""
+    ts = time_step(scene)
+    w, g = scene.width, scene.gravity
+    rate = scene.feed_rate if scene.feed_rate > 0 else 0.25 * (scene.box_width / scene.aspect_ratio) / \
+        math.sqrt(2.0 * scene.aspect_ratio * w / g)
+    rate = min(rate, _ROOM_LIMITED_FEED * scene.box_width_factor / 8.0)
+    band, _ = box_geometry(scene)
+    fall = math.sqrt(2.0 * band * w / g)
+    simulated = scene.n_grains / rate + fall + scene.max_relax_time
+    steps = int(math.ceil(simulated / ts.dt))
+    speed = ROD_STEPS_PER_SECOND * (_FLOAT32_GAIN if scene.dtype == "float32" else 1.0)
+    return Projection(steps, simulated, steps * scene.n_grains / speed)

@@ -1,0 +1,77 @@
+"""Presets: ``jaxdem deposit`` runs the fast protocol unless told otherwise, the
+paper's parameters are one option away, and both say what a run will cost."""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxdem import cli
+from jaxdem.model import prepare_deposition
+from jaxdem.protocol.presets import SOFTENING, preset_fields, preset_scene, projection
+from jaxdem.runner import Runner
+from jaxdem.scene import ConfigError, Scene
+
+
+def parse(*argv):
+    return cli.scene_from_args(cli.build_parser().parse_args(["deposit", "--out", "x.h5", *argv]))
+
+
+def test_fast_preset_is_the_papers_contact_softened_with_its_restitution():
+    paper, fast = preset_scene("paper"), preset_scene("fast")
+    assert paper.k_n == 1e3 and paper.gamma_t == 1e2 and paper.box_width_factor == 20.0
+    assert fast.k_n == pytest.approx(paper.k_n / SOFTENING)
+    assert fast.gamma_t == pytest.approx(paper.gamma_t / SOFTENING**0.4)
+    for name in ("mu", "kt_over_kn", "gamma_n_over_gamma_t", "cohesion_range", "insertion",
+                 "relax_threshold", "dt_fraction", "density", "width"):
+        assert getattr(fast, name) == getattr(paper, name), name
+    assert fast.quench_damping > 1.0 and paper.quench_damping == 1.0
+    with pytest.raises(ConfigError, match="preset"):
+        preset_fields("quick")
+
+
+def test_command_line_starts_from_the_fast_preset_unless_told(tmp_path):
+    assert parse() == preset_scene("fast")
+    assert parse("--preset", "paper", "--aspect", "5") == preset_scene("paper", aspect_ratio=5.0)
+    config = tmp_path / "s.toml"
+    config.write_text('preset = "paper"\nn_grains = 50\n')
+    assert parse("--config", str(config), "--mu", "0.3") == preset_scene("paper", n_grains=50,
+                                                                         mu=0.3)
+    assert parse("--config", str(config), "--preset", "fast") == preset_scene("fast", n_grains=50)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('preset = "quick"\n')
+    with pytest.raises(ConfigError, match="preset"):
+        parse("--config", str(bad))
+
+
+def test_projection_of_the_papers_grid_point_and_of_a_fast_run():
+    paper = projection(preset_scene("paper", aspect_ratio=2.0, n_grains=6000))
+    fast = projection(preset_scene("fast", aspect_ratio=3.0, n_grains=300))
+    assert paper.steps > 5e7  # the slow feed over a 600 w fall at dt ~ 6e-7 s
+    assert fast.steps < 1e6
+    assert paper.wall > 1e3 * fast.wall
+    assert math.isclose(paper.wall, paper.steps * 6000 / 0.5e6, rel_tol=1e-9)
+
+
+def test_fast_and_paper_contact_report_the_same_deposit():
+    """Smoke test: a few grains on the fast protocol and the same scene with the
+    paper's contact (stiffness and damping) agree on what they report.
+
+    Five grains alone on the floor do not relax in 0.05 s with either contact: a
+    rod bouncing with the paper's restitution (0.99) comes to rest only after about
+    ``2 v / (g (1 - e))``, 20 s at 1 m/s; in a pile, friction and collisions
+    between grains dissipate far faster (the statistical comparison is
+    ``benchmarks/protocol_fidelity.py``)."""
+    common = dict(aspect_ratio=2.0, n_grains=5, seed=4, max_relax_time=0.05, chunk_steps=5000)
+    fast = preset_scene("fast", **common)
+    paper = fast.replace(k_n=1e3, gamma_t=1e2)
+    reports = []
+    for scene in (fast, paper):
+        runner = Runner.from_simulation(prepare_deposition(scene), chunk_steps=scene.chunk_steps)
+        runner.run_deposition()
+        st = runner.state
+        reports.append(dict(active=int(np.sum(st.grains.active)), box=float(runner.params.box_width[0]),
+                            relaxed=bool(st.feed.relaxed[0]), settled=bool(st.feed.settled[0])))
+    print(f"\n[measured] fast {reports[0]}, paper contact {reports[1]}")
+    assert reports[0] == reports[1]
+    assert reports[0]["active"] == 5 and reports[0]["box"] == 16.0

@@ -1,0 +1,64 @@
+"""The quench: a drag that switches on once a deposit has settled by the paper's
+criterion, and only then.
+
+A nearly elastic pile (the paper's restitution, 0.99) keeps vibrating long after
+its kinetic energy has fallen below ``relax_threshold`` of its peak: net forces
+of several weights on some grains (overlaps of 1e-5 w make a vibration of 1e-5 w
+a force of order m g). The quench removes them without moving the packing.
+"""
+
+import numpy as np
+
+import jaxdem as jd
+from jaxdem.model import prepare_deposition
+from jaxdem.protocol.similarity import soften
+from jaxdem.runner import Runner
+
+# the paper's contact softened 100x with its damping rescaled (restitution 0.99)
+SCENE = soften(jd.Scene(aspect_ratio=2.0, n_grains=30, seed=2, insertion="surface",
+                        drop_height=2.0, feed_rate=4000.0, relax_threshold=1e-4, quench_threshold=1e-3,
+                        max_relax_time=0.4, box_width_factor=6.0, dtype="float64",
+                        chunk_steps=250), 100.0)
+QUENCH = 100.0  # contact damping x 100 once settled (restitution 0.99 -> ~0.4)
+
+
+def run(scene, steps=None):
+    runner = Runner.from_simulation(prepare_deposition(scene), chunk_steps=scene.chunk_steps)
+    if steps is None:
+        runner.run_deposition()
+    else:
+        runner.advance(steps)
+    return runner
+
+
+def test_quench_acts_only_after_settling_and_makes_the_pile_static():
+    # the unquenched pile, settled by the paper's criterion, is not static yet
+    rest = run(SCENE)
+    settle = int(rest.state.feed.settle_step[0])
+    assert bool(rest.state.feed.settled[0]) and settle > 0
+    assert not bool(rest.state.feed.relaxed[0])
+
+    # up to the settling step the quenched run is the unquenched engine's, bit for bit
+    chunk = SCENE.chunk_steps
+    upto = (settle // chunk) * chunk
+    plain = run(SCENE, steps=upto)
+    quenched = run(SCENE.replace(quench_damping=QUENCH), steps=upto)
+    np.testing.assert_array_equal(np.asarray(plain.state.grains.position),
+                                  np.asarray(quenched.state.grains.position))
+    np.testing.assert_array_equal(np.asarray(plain.state.grains.velocity),
+                                  np.asarray(quenched.state.grains.velocity))
+    before = np.asarray(quenched.state.grains.position[0])
+
+    quenched.run_deposition()
+    feed = quenched.state.feed
+    assert int(feed.settle_step[0]) == settle
+    assert bool(feed.relaxed[0]), "the quenched pile did not become static"
+    assert float(quenched.state.force_residual[0]) < 1e-2
+    moved = np.hypot(*(np.asarray(quenched.state.grains.position[0]) - before).T)
+    print(f"\n[measured] settled at step {settle}; quenched static at step "
+          f"{int(quenched.steps[0])}; unquenched at its limit (step {int(rest.steps[0])}): net "
+          f"force {float(rest.state.force_residual[0]):.2g} m g; moved after settling: median "
+          f"{np.median(moved):.1e} w, largest {moved.max():.2g} w")
+    # what moves after settling is the odd grain still toppling, not the packing
+    assert np.median(moved) < 1e-3
+    assert np.mean(moved > 0.05) <= 0.1
