@@ -19,7 +19,12 @@ enough for two cores: ``W = 8 d``, 200 grains at d = 2 and 300 at d = 10 (piles
 12-14 w deep in lengths at d = 2, 4-5 at d = 10). Two things are not the paper's even
 here, and are rows of their own: the feed (as fast as the room check allows, not
 the paper's "very low" rate: its own would take 10^7 steps per run) and the box
-and pile size. Each other row changes one thing (``ROWS``).
+and pile size. The side walls do not attract grains here (``wall_cohesion =
+False``; the paper's walls do): at ``Bo_g = 1e4`` grains released at the top of a
+box only 8 d wide stick to cohesive walls on their way down and bridge the box (a
+d = 2 pile hung from the walls with empty bands below it and grew into the
+insertion band, where the feed found no room). Each other row changes one thing
+(``ROWS``).
 
 Observables per run (``measure/``): bulk volume fraction, ``S = <cos 2 theta>``,
 ``f(theta)``, share of stressed grains whose major principal stress lies within
@@ -53,7 +58,7 @@ SEEDS = (1, 2, 3)
 # the paper's contact and insertion on a small scene (see the module docstring)
 PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0, mu=0.5,
              cohesion_range=1e-4, dt_fraction=20.0, integrator="verlet", dtype="float64",
-             box_width_factor=8.0, insertion="top", feed_rate=5000.0,
+             box_width_factor=8.0, insertion="top", feed_rate=5000.0, wall_cohesion=False,
              relax_threshold=1e-6, max_relax_time=0.4, quench_damping=100.0, chunk_steps=4000,
              checkpoint_seconds=120.0)
 SOFT = 50.0  # the fast protocol's softening: k_n = 20 N/m^1.5, contacts 4.8x longer

@@ -99,6 +99,25 @@ def _flatten(obj, prefix: str, arrays: dict):
             arrays[key] = np.asarray(value)
 
 
+def _stall_steps(a: dict):
+    from .model import STALL_TIME
+
+    return np.maximum(20 * a["params.feed_interval"],
+                      np.ceil(STALL_TIME / a["params.dt"]).astype(np.int32)).astype(np.int32)
+
+
+# leaves added after checkpoints were first written, and the value that reproduces the
+# older engine's behaviour (quench off; a stalled feed counted from the resume)
+UPGRADES = {
+    "params.quench_damping": lambda a: np.ones_like(a["params.dt"]),
+    "params.quench_threshold": lambda a: np.full_like(a["params.dt"], 1e-3),
+    "params.stall_steps": _stall_steps,
+    "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
+    "state.feed.settle_step": lambda a: np.full_like(a["state.feed.feed_end_step"], -1),
+    "state.feed.last_insert": lambda a: np.asarray(a["state.step"], np.int32),
+}
+
+
 def _build(cls, prefix: str, arrays: dict, used: set):
     import jax.numpy as jnp
 
@@ -113,6 +132,8 @@ def _build(cls, prefix: str, arrays: dict, used: set):
             used.add(key)
         elif f.default is None:
             kwargs[f.name] = None
+        elif key in UPGRADES:
+            kwargs[f.name] = jnp.asarray(UPGRADES[key](arrays))
         else:
             raise ConfigError(f"checkpoint: leaf '{key}' is missing (written by another version?)")
     return cls(**kwargs)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import errors
 from .geometry import Body, segment_distance
 from .state import Feed, Model, Params, SimState
 
@@ -92,7 +93,8 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
         grains = grains.replace(higher=put(grains.higher, jnp.zeros((3, 3), dtype)))
     next_insert = jnp.where(go, state.step + params.feed_interval,
                             jnp.where(is_due, state.step + 1, feed.next_insert))
-    feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert)
+    feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert,
+                        last_insert=jnp.where(go, state.step, feed.last_insert))
     return state.replace(grains=grains, feed=feed)
 
 
@@ -130,6 +132,7 @@ def progress(params: Params, state: SimState) -> SimState:
     settled = (~feeding) & landed & (ke < params.quench_threshold * reference)
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
+    state = _stalled(params, state, feeding)
     first = settled & ~feed.settled
     feed = feed.replace(ke_reference=reference, feed_end_step=feed_end,
                         settled=feed.settled | settled,
@@ -137,6 +140,19 @@ def progress(params: Params, state: SimState) -> SimState:
                         relaxed=feed.relaxed | relaxed,
                         done=feed.done | relaxed | out_of_time)
     return state.replace(feed=feed)
+
+
+def _stalled(params: Params, state: SimState, feeding) -> SimState:
+    """Record a feed that has found no room for ``stall_steps`` (the pile has grown into
+    the insertion band): the runner stops with this error instead of waiting forever."""
+    stalled = feeding & (state.step - state.feed.last_insert > params.stall_steps)
+    new = (state.error == 0) & stalled
+    value = ((state.step - state.feed.last_insert) * params.dt).astype(state.error_value.dtype)
+    return state.replace(
+        error=jnp.where(new, errors.FEED_STALLED, state.error),
+        error_step=jnp.where(new, state.step, state.error_step),
+        error_grain=jnp.where(new, state.feed.inserted, state.error_grain),
+        error_value=jnp.where(new, value, state.error_value))
 
 
 def quenched(params: Params, state: SimState) -> Params:
@@ -151,6 +167,7 @@ def empty_feed(seed: int) -> Feed:
         key=jax.random.PRNGKey(seed),
         inserted=jnp.array(0, jnp.int32),
         next_insert=jnp.array(0, jnp.int32),
+        last_insert=jnp.array(0, jnp.int32),
         ke_reference=jnp.array(0.0),
         feed_end_step=jnp.array(-1, jnp.int32),
         settled=jnp.array(False),

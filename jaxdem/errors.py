@@ -6,6 +6,7 @@ OK = 0
 NON_FINITE = 1
 DEEP_OVERLAP = 2
 CROSSING = 3
+FEED_STALLED = 4
 
 MAX_OVERLAP = 0.1  # [w]: a blow-up once any overlap exceeds this (or twice the expected one)
 
@@ -13,6 +14,8 @@ _WHAT = {
     NON_FINITE: "position or velocity became non-finite (NaN or inf)",
     DEEP_OVERLAP: "overlap {value:.4g} w exceeds the limit (0.1 w, or twice the deepest overlap the scene expects)",
     CROSSING: "core segments of two grains cross (interpenetration)",
+    FEED_STALLED: ("no room to insert this grain for {value:.3g} s: the pile has reached the "
+                   "insertion band (raise box_height, or use insertion = \"surface\")"),
 }
 
 

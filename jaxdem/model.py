@@ -50,6 +50,9 @@ class Simulation(NamedTuple):
     state: SimState
 
 
+STALL_TIME = 0.5  # [s] a feed with no room for this long (and 20 intervals) stops the run
+
+
 def dtype_of(scene: Scene):
     if scene.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -109,6 +112,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         grain_half_length=f(scene.half_length), grain_radius=f(scene.radius), grain_mass=f(mass),
         grain_inertia=f(inertia), box_width=f(scene.box_width), insert_height=f(band),
         feed_interval=jnp.asarray(interval, jnp.int32), insert_speed=f(scene.insert_speed / w),
+        stall_steps=jnp.asarray(max(20 * interval, int(math.ceil(STALL_TIME / dt))), jnp.int32),
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),

@@ -75,6 +75,7 @@ class Params:
     box_width: jnp.ndarray  # W [w]
     insert_height: jnp.ndarray  # band centre (top) or drop height above the surface [w]
     feed_interval: jnp.ndarray  # int32, steps between insertions
+    stall_steps: jnp.ndarray  # int32, steps without room to insert that stop the run
     insert_speed: jnp.ndarray  # largest initial speed [w/s]
     n_target: jnp.ndarray  # int32, grains to deposit
     relax_threshold: jnp.ndarray  # fraction of the feeding kinetic energy
@@ -125,6 +126,7 @@ class Feed:
     key: jnp.ndarray  # PRNG key
     inserted: jnp.ndarray  # int32, grains inserted so far
     next_insert: jnp.ndarray  # int32, step of the next insertion attempt
+    last_insert: jnp.ndarray  # int32, step of the last insertion (0 before the first)
     ke_reference: jnp.ndarray  # largest mean kinetic energy seen [kg w^2/s^2]
     feed_end_step: jnp.ndarray  # int32, step at which feeding finished (-1 before)
     settled: jnp.ndarray  # bool, fed, landed, kinetic energy below quench_threshold (the quench is on)

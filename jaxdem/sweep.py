@@ -352,6 +352,14 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
 
+    if not args.resume:
+        from .cli import _duration
+        from .protocol.presets import projection
+
+        plans = [projection(scene) for scene in sweep.scenes]
+        print(f"projected: at most {sum(p.steps for p in plans):,} steps over {sweep.n_points} "
+              f"points, about {_duration(sum(p.wall for p in plans))} on two cores",
+              file=sys.stderr)
     workers = args.workers if args.workers >= 0 else sweep.options.workers
     if not args.resume and workers != 1:
         from .sharding import request_cpu_devices

@@ -190,3 +190,25 @@ def test_kill_and_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
     assert not out.exists() and 0 < stopped_at < final_steps
     _resume(out, cache, stopped_at)
     _assert_same_run(ref_out, out)
+
+
+def test_checkpoint_of_an_older_version_gains_the_new_leaves(fresh, tmp_path):
+    """Leaves added since (quench, stalled-feed guard) take the values that reproduce
+    the older engine: the quench off, a stall counted from the resume."""
+    path = str(tmp_path / "c.ckpt")
+    checkpoint.save(path, fresh, TINY)
+    with np.load(path) as npz:
+        kept = {k: npz[k] for k in npz.files}
+    dropped = [k for k in checkpoint.UPGRADES if k in kept]
+    assert len(dropped) == len(checkpoint.UPGRADES)
+    for key in dropped:
+        kept.pop(key)
+    with open(path, "wb") as fh:
+        np.savez(fh, **kept)
+    ckpt = checkpoint.load(path, TINY)
+    assert np.all(np.asarray(ckpt.params.quench_damping) == 1.0)
+    assert not np.any(np.asarray(ckpt.state.feed.settled))
+    np.testing.assert_array_equal(np.asarray(ckpt.params.stall_steps),
+                                  np.asarray(fresh.params.stall_steps))
+    np.testing.assert_array_equal(np.asarray(ckpt.state.feed.last_insert),
+                                  np.asarray(fresh.state.step))

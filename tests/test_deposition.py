@@ -98,3 +98,15 @@ def test_points_of_a_batch_keep_their_own_parameters():
     np.testing.assert_allclose(np.asarray(sim.params.box_width), [40, 40, 60, 60])
     assert sim.model.cohesion
     np.testing.assert_allclose(np.asarray(sim.params.cohesion_acceleration)[[0, 2]], 0.0)
+
+
+def test_a_feed_that_finds_no_room_stops_with_the_step_and_the_cause():
+    """A pile grown into the insertion band leaves no room: the run stops with an
+    error naming the step, the grain and the cause instead of waiting forever."""
+    scene = jd.Scene(aspect_ratio=2.0, n_grains=20, seed=1, box_height=2.0, box_width_factor=3.0,
+                     **{**FAST, "insertion": "top", "k_n": 1.0})
+    runner = Runner.from_simulation(prepare_deposition(scene), chunk_steps=2000)
+    with pytest.raises(jd.SimulationError, match="no room to insert") as info:
+        runner.run_deposition(max_steps=400_000)
+    assert 0 < info.value.grain < scene.n_grains  # the grain that could not be inserted
+    assert info.value.value >= 0.5  # seconds without room

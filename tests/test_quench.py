@@ -16,7 +16,8 @@ from jaxdem.runner import Runner
 
 # the paper's contact softened 100x with its damping rescaled (restitution 0.99)
 SCENE = soften(jd.Scene(aspect_ratio=2.0, n_grains=30, seed=2, insertion="surface",
-                        drop_height=2.0, feed_rate=4000.0, relax_threshold=1e-4, quench_threshold=1e-3,
+                        drop_height=2.0, feed_rate=4000.0, relax_threshold=1e-4,
+                        quench_threshold=1e-3,
                         max_relax_time=0.4, box_width_factor=6.0, dtype="float64",
                         chunk_steps=250), 100.0)
 QUENCH = 100.0  # contact damping x 100 once settled (restitution 0.99 -> ~0.4)
@@ -43,10 +44,9 @@ def test_quench_acts_only_after_settling_and_makes_the_pile_static():
     upto = (settle // chunk) * chunk
     plain = run(SCENE, steps=upto)
     quenched = run(SCENE.replace(quench_damping=QUENCH), steps=upto)
-    np.testing.assert_array_equal(np.asarray(plain.state.grains.position),
-                                  np.asarray(quenched.state.grains.position))
-    np.testing.assert_array_equal(np.asarray(plain.state.grains.velocity),
-                                  np.asarray(quenched.state.grains.velocity))
+    for name in ("position", "velocity", "angle", "angular_velocity"):
+        np.testing.assert_array_equal(np.asarray(getattr(plain.state.grains, name)),
+                                      np.asarray(getattr(quenched.state.grains, name)))
     before = np.asarray(quenched.state.grains.position[0])
 
     quenched.run_deposition()
