@@ -283,7 +283,7 @@ def deposit(args) -> int:
 
         plan = projection(scene)
         print(f"projected: at most {plan.steps:,} steps ({plan.simulated:.3g} s simulated at dt = "
-              f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores", file=sys.stderr)
+              f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores", flush=True)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
     recorder = None  # the run's frames (jaxdem.frames), set below

@@ -358,8 +358,7 @@ def main(argv=None) -> int:
 
         plans = [projection(scene) for scene in sweep.scenes]
         print(f"projected: at most {sum(p.steps for p in plans):,} steps over {sweep.n_points} "
-              f"points, about {_duration(sum(p.wall for p in plans))} on two cores",
-              file=sys.stderr)
+              f"points, about {_duration(sum(p.wall for p in plans))} on two cores", flush=True)
     workers = args.workers if args.workers >= 0 else sweep.options.workers
     if not args.resume and workers != 1:
         from .sharding import request_cpu_devices
