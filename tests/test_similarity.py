@@ -5,9 +5,11 @@ engine on two-body impacts (float64), and the overlap bound limits the softening
 Measured (``pytest tests/test_similarity.py -s`` prints them), paper's contact
 against ``soften(paper, 50)`` (``k_n = 20``, ``gamma_t = 20.9`` 1/s), t_c / 200:
 
-    d   target  speed   e_n paper  e_n soft   (unscaled damping)
-    2   grain   0.5     0.9963     0.9963     0.984
-    10  wall    3.0     0.9933     0.9933     0.969
+    d   target  speed [m/s]  e_n paper  e_n soft   (unscaled damping)
+    2   grain   0.5          0.9963     0.9963     0.983
+    2   grain   3.0          0.9974     0.9974
+    10  wall    0.5          0.9904     0.9905     0.956
+    10  wall    3.0          0.9933     0.9933
 """
 
 import math
@@ -19,23 +21,25 @@ from jaxdem.protocol.similarity import largest_softening, soften
 from jaxdem.scales import time_step
 from jaxdem.scene import ConfigError, Scene
 
-CASES = [(2.0, "grain", 0.5), (10.0, "wall", 3.0)]
+CASES = [(2.0, "grain"), (10.0, "wall")]
+SPEEDS = (0.5, 1.0, 3.0)  # [m/s] drops of 2-10 w onto the surface, falls from the top
 
 
-@pytest.mark.parametrize("aspect,target,speed", CASES)
-def test_softened_contact_keeps_the_papers_restitution(aspect, target, speed):
+@pytest.mark.parametrize("aspect,target", CASES)
+def test_softened_contact_keeps_the_papers_restitution(aspect, target):
     paper = Scene(aspect_ratio=aspect, dtype="float64")
     soft = soften(paper, 50.0)
-    unscaled = soften(paper, 50.0, scale_damping=False)
-    e_paper = restitution(paper, speed, target).normal
-    e_soft = restitution(soft, speed, target).normal
-    e_unscaled = restitution(unscaled, speed, target).normal
-    print(f"\n[measured] d={aspect:g} {target} {speed} m/s: e_n paper {e_paper:.4f}, "
-          f"softened {e_soft:.4f}, damping unscaled {e_unscaled:.4f}")
-    assert 0.98 < e_paper < 1.0  # the paper's nearly elastic contact
-    assert e_soft == pytest.approx(e_paper, rel=1e-2)
-    assert abs(e_soft - e_paper) < 2e-4  # the similarity is exact up to the step
-    assert e_unscaled < e_paper - 1e-2  # the test can tell a wrong rule
+    for speed in SPEEDS:
+        e_paper = restitution(paper, speed, target).normal
+        e_soft = restitution(soft, speed, target).normal
+        print(f"\n[measured] d={aspect:g} {target} {speed} m/s: e_n paper {e_paper:.4f}, "
+              f"softened {e_soft:.4f}")
+        assert 0.98 < e_paper < 1.0  # the paper's nearly elastic contact
+        assert e_soft == pytest.approx(e_paper, rel=1e-2)
+        assert abs(e_soft - e_paper) < 2e-4  # the similarity is exact up to the step
+    # the test can tell a wrong rule: damping left unscaled lowers e by more than 1 %
+    e_unscaled = restitution(soften(paper, 50.0, scale_damping=False), SPEEDS[0], target).normal
+    assert e_unscaled < e_paper - 1e-2
 
 
 def test_softened_contact_keeps_the_tangential_restitution_of_slow_impacts():
