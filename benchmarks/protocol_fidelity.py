@@ -248,7 +248,9 @@ def figure(found: dict, path: str):
         ax.set_title(f"d = {d:g}, Bo_g = {bo:g}")
         ax.set_xlabel("theta [rad]")
     axes[0].set_ylabel("f(theta), mean over seeds")
-    axes[-1].legend(fontsize=7)
+    for ax in axes:
+        if ax.lines:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
