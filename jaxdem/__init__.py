@@ -12,6 +12,8 @@ from .packing import Packing, packing
 from .stress import contact_counts, grain_stress, load_balance, mean_stress, pressure_profile, principal_direction
 from .model import (Simulation, Wall, prepare_configuration, prepare_deposition,
                     prepare_depositions, time_step)
+from .protocol.presets import preset_scene, projection
+from .protocol.similarity import largest_softening, soften
 from .runner import Runner
 from .scene import ConfigError, Scene
 
@@ -21,5 +23,6 @@ __all__ = [
     "load_balance", "make_measure", "mean_stress", "measure", "order_parameter",
     "orientation_histogram", "packing", "prepare_configuration", "prepare_deposition",
     "prepare_depositions", "pressure_profile", "principal_direction", "read_result", "read_scene",
-    "time_step", "write_result", "write_run",
+    "time_step", "write_result", "write_run", "largest_softening", "preset_scene", "projection",
+    "soften",
 ]
