@@ -25,7 +25,7 @@ from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .neighbors import build, empty_contacts
 from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
-                     dynamic_overlap, float32_spacing, grain_constants, relax_force,
+                     dynamic_overlap, feed_rate, float32_spacing, grain_constants, relax_force,
                      resting_overlap, time_step, warn_unstable)
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
@@ -94,11 +94,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
     unit = axis / np.where(length > 0, length, 1.0)[:, None]
     centre = 0.5 * (start + end)
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    feed_rate = scene.feed_rate
-    if feed_rate <= 0:
-        feed_rate = 0.25 * (scene.box_width / scene.aspect_ratio) / math.sqrt(
-            2.0 * scene.aspect_ratio * w / scene.gravity)
-    interval = max(1, int(round(1.0 / (feed_rate * dt))))
+    interval = max(1, int(round(1.0 / (feed_rate(scene) * dt))))
     return Params(
         k_n=f(k), k_t=f(scene.kt_over_kn * k), gamma_n=f(scene.gamma_n_over_gamma_t * scene.gamma_t),
         gamma_t=f(scene.gamma_t), mu=f(scene.mu),

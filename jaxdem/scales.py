@@ -55,6 +55,15 @@ def box_geometry(scene: Scene):
     return band, top
 
 
+def feed_rate(scene: Scene) -> float:
+    """Grains inserted per second: ``Scene.feed_rate``, or the default low rate of a
+    quarter of a row of grains (``W / d``) per fall time over one grain length."""
+    if scene.feed_rate > 0:
+        return scene.feed_rate
+    return 0.25 * (scene.box_width / scene.aspect_ratio) / math.sqrt(
+        2.0 * scene.aspect_ratio * scene.width / scene.gravity)
+
+
 def dynamic_overlap(k: float, force: float, m_pair: float, speed: float) -> float:
     """Deepest overlap [w] of a Hertz contact hit at ``speed`` [w/s] under a force
     ``force`` [kg w/s^2] engaged at once (cohesion plus weight).

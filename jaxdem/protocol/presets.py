@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from ..scales import box_geometry, time_step
+from ..scales import box_geometry, feed_rate, time_step
 from ..scene import ConfigError, Scene
 from .similarity import soften
 
@@ -76,9 +76,7 @@ def projection(scene: Scene) -> Projection:
     and the whole relaxation allowance ``max_relax_time`` (an upper bound)."""
     ts = time_step(scene)
     w, g = scene.width, scene.gravity
-    rate = scene.feed_rate if scene.feed_rate > 0 else 0.25 * (scene.box_width / scene.aspect_ratio) / \
-        math.sqrt(2.0 * scene.aspect_ratio * w / g)
-    rate = min(rate, _ROOM_LIMITED_FEED * scene.box_width_factor / 8.0)
+    rate = min(feed_rate(scene), _ROOM_LIMITED_FEED * scene.box_width_factor / 8.0)
     band, _ = box_geometry(scene)
     fall = math.sqrt(2.0 * band * w / g)
     simulated = scene.n_grains / rate + fall + scene.max_relax_time
