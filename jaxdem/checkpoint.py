@@ -112,6 +112,8 @@ UPGRADES = {
     "params.quench_damping": lambda a: np.ones_like(a["params.dt"]),
     "params.quench_threshold": lambda a: np.full_like(a["params.dt"], 1e-3),
     "params.stall_steps": _stall_steps,
+    "params.quench_steps": lambda a: np.full_like(a["params.feed_interval"], -1),
+    "params.release_height": lambda a: np.asarray(a["params.insert_height"]),
     "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
     "state.feed.settle_step": lambda a: np.full_like(a["state.feed.feed_end_step"], -1),
     "state.feed.last_insert": lambda a: np.asarray(a["state.step"], np.int32),

@@ -156,12 +156,11 @@ def scene_from_args(args) -> Scene:
         named = data.pop("preset", None)
         preset = preset or named
         data = coerce_fields(Scene, data, args.config)
-    data = {**preset_fields(preset or "fast"), **data}
     for f in dataclasses.fields(Scene):
         raw = getattr(args, f.name)
         if raw is not None:
             data[f.name] = _parse_value(f, raw)
-    return Scene(**data)
+    return Scene(**{**preset_fields(preset or "fast", data.get("bond_number", 0.0)), **data})
 
 
 def _optional_module(name: str):

@@ -81,7 +81,7 @@ def check_deposit(args):
 
     scene = scene_from_args(args)
     from . import checkpoint
-    from .model import box_geometry, check_precision
+    from .model import box_geometry, check_precision, check_quench
 
     ckpt_path = checkpoint.checkpoint_path(args.out)
     check_output_file(args.out, "out")
@@ -96,6 +96,7 @@ def check_deposit(args):
         checkpoint.check_frames(ckpt_path, checkpoint.check_config(ckpt_path, scene), args.frames)
         checkpoint.verify(ckpt_path)
     check_precision(scene, box_geometry(scene)[1])
+    check_quench(scene)
     measure = None if args.no_measure else _optional_module("jaxdem.measure")
     if measure is None and not args.no_measure:
         print("jaxdem deposit: warning: jaxdem.measure is not available; the result will have "

@@ -55,13 +55,19 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     reach = a * jnp.abs(jnp.cos(angle)) + r + _ROOM
     u = jax.random.uniform(k_x, (m,), dtype)
     x = reach + u * (params.box_width - 2.0 * reach)
-    if model.insertion == "surface":
-        y0 = surface_height(params, state) + params.insert_height
-    else:
+    if model.insertion == "top":
         y0 = params.insert_height
+    else:
+        y0 = surface_height(params, state) + params.insert_height
+    if model.insertion == "fall":  # where a grain released at the top band passes
+        y0 = jnp.minimum(y0, params.release_height)
     # the lowest point of the grain sits at the band height, whatever its tilt
     y = y0 + a * jnp.abs(jnp.sin(angle)) + r
     velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
+    if model.insertion == "fall":  # ... and the speed it has there
+        drop = jnp.maximum(params.release_height - y0, 0.0)
+        v_fall = jnp.sqrt(2.0 * params.gravity * drop)
+        velocity = velocity.at[1].add(-v_fall)
 
     # room against every active grain
     other = Body(grains.position[None, :, 0], grains.position[None, :, 1],
@@ -118,7 +124,8 @@ def progress(params: Params, state: SimState) -> SimState:
     grain with a net force above ``relax_force`` of its weight (``RELAX_FORCE``,
     or what float32 can resolve: :func:`jaxdem.scales.relax_force`). Settled is
     the same with ``quench_threshold`` for the kinetic energy and no force
-    test; it stays set once met and switches the quench on (:func:`quenched`).
+    test, or ``quench_steps`` after the feed ended whatever the kinetic energy
+    (when set); it stays set once met and switches the quench on (:func:`quenched`).
     """
     feed = state.feed
     ke = state.kinetic_energy
@@ -130,6 +137,8 @@ def progress(params: Params, state: SimState) -> SimState:
     landed = jnp.all(~g.active | (state.touching > 0))
     balanced = state.force_residual < params.relax_force
     settled = (~feeding) & landed & (ke < params.quench_threshold * reference)
+    late = (params.quench_steps >= 0) & (state.step - feed_end >= params.quench_steps)
+    settled = settled | ((~feeding) & late)
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
     state = _stalled(params, state, feeding)

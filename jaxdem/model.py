@@ -24,7 +24,7 @@ from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .neighbors import build, empty_contacts
-from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
+from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision, release_height,  # noqa: F401
                      dynamic_overlap, feed_rate, float32_spacing, grain_constants, relax_force,
                      resting_overlap, time_step, warn_unstable)
 from .scene import ConfigError, Scene
@@ -107,12 +107,15 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         wall_cohesion=f([1.0 if wl.cohesive else 0.0 for wl in walls]),
         grain_half_length=f(scene.half_length), grain_radius=f(scene.radius), grain_mass=f(mass),
         grain_inertia=f(inertia), box_width=f(scene.box_width), insert_height=f(band),
+        release_height=f(release_height(scene)),
         feed_interval=jnp.asarray(interval, jnp.int32), insert_speed=f(scene.insert_speed / w),
         stall_steps=jnp.asarray(max(20 * interval, int(math.ceil(STALL_TIME / dt))), jnp.int32),
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
         quench_damping=f(scene.quench_damping), quench_threshold=f(scene.quench_threshold),
+        quench_steps=jnp.asarray(int(math.ceil(scene.quench_after / dt)) if scene.quench_after > 0
+                                 else -1, jnp.int32),
     )
 
 
@@ -161,9 +164,25 @@ def prepare_deposition(scene: Scene) -> Simulation:
     return _deposition_state(scene, model, params)
 
 
+QUENCH_STABILITY = 0.5  # largest gamma_n dt of the quenched dashpot (explicit steps: < 2)
+
+
+def check_quench(scene: Scene, dt: float = 0.0):
+    """Refuse a quench whose dashpot the explicit step (``dt``, else the scene's) cannot
+    integrate."""
+    dt = dt or time_step(scene).dt
+    rate = scene.quench_damping * scene.gamma_n_over_gamma_t * scene.gamma_t * dt
+    if scene.quench_damping > 1.0 and rate > QUENCH_STABILITY:
+        raise ConfigError(
+            f"quench_damping: the quenched normal damping rate times the time step is "
+            f"{rate:.2g} (> {QUENCH_STABILITY}): the step would be unstable; lower it to at "
+            f"most {scene.quench_damping * QUENCH_STABILITY / rate:.3g}")
+
+
 def _deposition_parts(scene: Scene):
     ts = time_step(scene)
     warn_unstable(scene, ts)
+    check_quench(scene, ts.dt)
     band, top = box_geometry(scene)
     check_precision(scene, top)
     cell = scene.aspect_ratio + scene.skin

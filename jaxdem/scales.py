@@ -42,15 +42,29 @@ def grain_constants(scene: Scene):
     return mass, inertia, reduced
 
 
+def release_height(scene: Scene) -> float:
+    """Height [w] of the band at the top of the box grains are released from at rest
+    (``insertion = "top"``, and the fall ``"fall"`` reproduces): ``box_height``, or
+    ``d + 4`` above the expected pile."""
+    if scene.box_height > 0:
+        return scene.box_height
+    phi = 0.25 if scene.bond_number > 0 else 0.45
+    pile = scene.n_grains * scene.grain_area / (scene.box_width * phi)
+    return pile + scene.aspect_ratio + 4.0
+
+
 def box_geometry(scene: Scene):
-    """Insertion height and grid top [w] for the scene's deposition protocol."""
+    """Insertion height (``"surface"``, ``"fall"``: above the surface) and grid top [w]."""
     phi = 0.25 if scene.bond_number > 0 else 0.45
     pile = scene.n_grains * scene.grain_area / (scene.box_width * phi)
     if scene.insertion == "surface":
         band = scene.drop_height
         top = pile + scene.drop_height + scene.aspect_ratio + 2.0
+    elif scene.insertion == "fall":
+        band = scene.drop_height
+        top = release_height(scene) + scene.aspect_ratio + 2.0
     else:
-        band = scene.box_height if scene.box_height > 0 else pile + scene.aspect_ratio + 4.0
+        band = release_height(scene)
         top = band + scene.aspect_ratio + 2.0
     return band, top
 
@@ -94,7 +108,7 @@ def time_step(scene: Scene) -> TimeStep:
     mass, _, reduced = grain_constants(scene)
     m_pair = 0.5 * reduced
     band, top = box_geometry(scene)
-    fall = scene.drop_height if scene.insertion == "surface" else band
+    fall = scene.drop_height if scene.insertion == "surface" else release_height(scene)
     v = math.sqrt(2.0 * (g / w) * fall) + math.sqrt(2.0) * scene.insert_speed / w  # w/s
     impact = 2.94 * (1.25 * m_pair / k) ** 0.4 * v**-0.2
     d_max = dynamic_overlap(k, (scene.bond_number + 1.0) * mass * (g / w), m_pair, v)

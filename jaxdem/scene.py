@@ -24,7 +24,7 @@ class ConfigError(ValueError):
 
 
 INTEGRATORS = ("verlet", "gear")
-INSERTIONS = ("top", "surface")
+INSERTIONS = ("top", "surface", "fall")
 COHESION_SHARING = ("pair", "contact")
 DTYPES = ("float32", "float64")
 
@@ -55,9 +55,15 @@ class Scene:
             from the expected pile height.
     Deposition:
         feed_rate: grains inserted per second; 0 picks the default low rate.
-        insertion: ``"top"`` (band at the top of the box, as the paper) or
-            ``"surface"`` (fixed ``drop_height`` above the current surface).
-        drop_height: [w], for ``insertion = "surface"``.
+        insertion: ``"top"`` (released at rest from a band at the top of the box,
+            as the paper), ``"surface"`` (at rest, a fixed ``drop_height`` above
+            the current surface) or ``"fall"`` (``drop_height`` above the surface,
+            moving down at the speed of a fall from the top band: each grain's
+            flight below that height, and its impact, are the ``"top"`` ones; the
+            fall through the empty box is not simulated and the band, where the
+            grains are fast, clears sooner, so the room check lets a faster feed
+            through).
+        drop_height: [w], for ``insertion = "surface"`` and ``"fall"``.
         insert_speed: largest random initial speed [m/s].
         relax_threshold: relaxed when mean kinetic energy < threshold x its
             value during feeding (the largest mean kinetic energy of the run).
@@ -72,6 +78,10 @@ class Scene:
             1 (default, the paper's protocol): no quench.
         quench_threshold: kinetic energy (fraction of its peak) below which the
             quench starts; it must be above ``relax_threshold``.
+        quench_after: [s] the quench also starts this long after the feed ended,
+            whatever the kinetic energy (0, default: no time trigger). A cohesive
+            pile of nearly elastic grains rings on its bonds (kinetic energy at
+            1e-3 to 1e-1 of its peak for seconds) and never meets the threshold.
         seed: PRNG seed; the same seed reproduces a run exactly.
     Numerics:
         integrator: ``"verlet"`` (velocity Verlet) or ``"gear"`` (fifth-order
@@ -110,6 +120,7 @@ class Scene:
     max_relax_time: float = 1.0
     quench_damping: float = 1.0
     quench_threshold: float = 1e-3
+    quench_after: float = 0.0
     seed: int = 0
     integrator: str = "verlet"
     dt: float = 0.0
@@ -233,6 +244,7 @@ def _validate(s: Scene):
                  "checkpoint_seconds"):
         _require(getattr(s, name) >= 0.0, f"{name}: must be >= 0, got {getattr(s, name)}")
     _require(s.quench_damping >= 1.0, f"quench_damping: must be >= 1, got {s.quench_damping}")
+    _require(s.quench_after >= 0.0, f"quench_after: must be >= 0 [s], got {s.quench_after}")
     _require(s.quench_threshold > 0.0, f"quench_threshold: must be > 0, got {s.quench_threshold}")
     _require(s.quench_damping == 1.0 or s.quench_threshold > s.relax_threshold,
              f"quench_threshold: must be above relax_threshold ({s.relax_threshold}), "

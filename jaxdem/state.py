@@ -73,7 +73,8 @@ class Params:
     grain_mass: jnp.ndarray  # [kg]
     grain_inertia: jnp.ndarray  # [kg w^2]
     box_width: jnp.ndarray  # W [w]
-    insert_height: jnp.ndarray  # band centre (top) or drop height above the surface [w]
+    insert_height: jnp.ndarray  # band (top) or drop height above the surface [w]
+    release_height: jnp.ndarray  # top band a "fall" insertion reproduces the fall from [w]
     feed_interval: jnp.ndarray  # int32, steps between insertions
     stall_steps: jnp.ndarray  # int32, steps without room to insert that stop the run
     insert_speed: jnp.ndarray  # largest initial speed [w/s]
@@ -83,6 +84,7 @@ class Params:
     relax_steps: jnp.ndarray  # int32, steps allowed after feeding
     quench_damping: jnp.ndarray  # factor on gamma_n, gamma_t once settled (1: none)
     quench_threshold: jnp.ndarray  # settled below this fraction of the peak kinetic energy
+    quench_steps: jnp.ndarray  # int32, settled this many steps after the feed ended (-1: never)
 
 
 @pytree_dataclass

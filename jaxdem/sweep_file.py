@@ -143,16 +143,16 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: '{key}' must be a table [{key}]")
     table = dict(data.get("scene", {}))
-    base = _preset(table.pop("preset", None), where)
+    preset = _preset(table.pop("preset", None), where)
     shared = coerce_fields(Scene, table, f"{where} [scene]")
     options = SweepOptions(**coerce_fields(SweepOptions, data.get("sweep", {}), f"{where} [sweep]"))
     axes = _parse_grid(data.get("grid", {}), shared, where)
     grid = {k: v for axis in axes for k, v in axis.items()}
-    shared = {**base, **shared}
     scenes = []
     for point in grid_points(axes):
+        fields = {**shared, **point}
         try:
-            scenes.append(Scene(**{**shared, **point}))
+            scenes.append(Scene(**{**preset(fields.get("bond_number", 0.0)), **fields}))
         except ConfigError as exc:
             desc = ", ".join(f"{k}={v!r}" for k, v in point.items())
             raise ConfigError(f"{where}: grid point ({desc}): {exc}") from None
@@ -161,16 +161,17 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
     return sweep
 
 
-def _preset(name, where: str) -> dict:
-    """The fields of ``[scene] preset`` (``jaxdem.protocol.presets``); none without one
-    (the points then start from ``Scene()``, the paper's parameters in float32)."""
+def _preset(name, where: str):
+    """``bond_number -> fields`` of ``[scene] preset`` (``jaxdem.protocol.presets``: the
+    fast preset's contact depends on the cohesion); none without one (the points then
+    start from ``Scene()``, the paper's parameters in float32)."""
     if name is None:
-        return {}
+        return lambda bond_number: {}
     from .protocol.presets import PRESETS, preset_fields
 
     if name not in PRESETS:
         raise ConfigError(f"{where} [scene]: preset: expected one of {tuple(PRESETS)}, got {name!r}")
-    return preset_fields(name)
+    return lambda bond_number: preset_fields(name, bond_number)
 
 
 def _parse_grid(table: dict, shared: dict, where: str) -> list:
@@ -233,11 +234,12 @@ def grid_points(axes: list) -> list:
 
 def _check_points(sweep: Sweep):
     """Checks the engine would make at compile time, made now (float32 precision)."""
-    from .model import box_geometry, check_precision
+    from .model import box_geometry, check_precision, check_quench
 
     for i, scene in enumerate(sweep.scenes):
         try:
             check_precision(scene, box_geometry(scene)[1])
+            check_quench(scene)
         except ConfigError as exc:
             raise ConfigError(f"{sweep.where}: grid point ({sweep.label(i)}): {exc}") from None
 

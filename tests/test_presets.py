@@ -11,6 +11,7 @@ from jaxdem.model import prepare_deposition
 from jaxdem.protocol.presets import SOFTENING, preset_fields, preset_scene, projection
 from jaxdem.runner import Runner
 from jaxdem.scene import ConfigError, Scene
+from jaxdem.sweep_file import parse_sweep
 
 
 def parse(*argv):
@@ -28,6 +29,23 @@ def test_fast_preset_is_the_papers_contact_softened_with_its_restitution():
     assert fast.quench_damping > 1.0 and paper.quench_damping == 1.0
     with pytest.raises(ConfigError, match="preset"):
         preset_fields("quick")
+
+
+def test_fast_preset_keeps_the_papers_contact_where_grains_cohere(tmp_path):
+    """Softening deepens a cohesive bond's well as s^(2/3) (the resting overlap under
+    the pull): with cohesion the fast protocol keeps the paper's contact, on every
+    path that builds a scene (Python, command line, sweep file)."""
+    paper = preset_scene("paper")
+    for bond in (1e3, 1e4):
+        fast = preset_scene("fast", bond_number=bond)
+        assert (fast.k_n, fast.gamma_t) == (paper.k_n, paper.gamma_t)
+        assert fast.box_width_factor == 8.0 and fast.quench_damping > 1.0
+        assert parse("--bond", str(bond)) == fast
+    assert preset_scene("fast", bond_number=0.0).k_n == pytest.approx(paper.k_n / SOFTENING)
+    assert preset_scene("fast", bond_number=1e4, k_n=50.0).k_n == 50.0  # a field still wins
+    sweep = parse_sweep('[scene]\npreset = "fast"\nn_grains = 20\n[grid]\nbond_number = [0, 1e4]\n')
+    assert [s.k_n for s in sweep.scenes] == [pytest.approx(paper.k_n / SOFTENING), paper.k_n]
+    assert sweep.scenes[1] == preset_scene("fast", n_grains=20, bond_number=1e4)
 
 
 def test_command_line_starts_from_the_fast_preset_unless_told(tmp_path):

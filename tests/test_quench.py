@@ -62,3 +62,30 @@ def test_quench_acts_only_after_settling_and_makes_the_pile_static():
     # what moves after settling is the odd grain still toppling, not the packing
     assert np.median(moved) < 1e-3
     assert np.mean(moved > 0.05) <= 0.1
+
+
+def test_quench_after_starts_the_quench_at_a_set_time_whatever_the_kinetic_energy():
+    """``quench_after``: the quench starts that long after the feed ended even though
+    the kinetic energy is still far above ``quench_threshold`` (a threshold no pile
+    reaches here, 1e-9 of the peak)."""
+    scene = SCENE.replace(quench_damping=QUENCH, quench_threshold=1e-9, relax_threshold=1e-10,
+                          max_relax_time=0.02, quench_after=0.005)
+    runner = run(scene)
+    feed, dt = runner.state.feed, float(runner.params.dt[0])
+    delay = (int(feed.settle_step[0]) - int(feed.feed_end_step[0])) * dt
+    assert bool(feed.settled[0])
+    assert abs(delay - 0.005) <= dt
+    off = run(scene.replace(quench_after=0.0))
+    assert not bool(off.state.feed.settled[0]) and int(off.state.feed.settle_step[0]) == -1
+
+
+def test_a_quench_the_step_cannot_integrate_is_refused_naming_the_field():
+    # tiny-grid contact (gamma_n = 6000 1/s, dt ~ 2e-5 s): x 10 would put gamma_n dt at 1.2
+    scene = jd.Scene(n_grains=10, aspect_ratio=2.0, k_n=2.0, gamma_t=2000.0, dt_fraction=10.0,
+                     insertion="surface", drop_height=2.0, quench_damping=10.0,
+                     quench_threshold=1e-2, relax_threshold=1e-3)
+    import pytest
+
+    with pytest.raises(jd.scene.ConfigError, match="quench_damping: .* unstable; lower it to"):
+        prepare_deposition(scene)
+    prepare_deposition(scene.replace(quench_damping=3.0))

@@ -2,10 +2,11 @@
 dimensionless groups, and what a run of each is projected to cost.
 
 ``Scene()`` is the paper's contact and insertion (its field defaults). The fast
-protocol is the paper's contact softened 50 times by the similarity rules
-(:func:`jaxdem.protocol.similarity.soften`: ``k_n = 20`` N/m^1.5, damping rates
-divided by ``50^(2/5) = 4.78``, so the restitution of every impact is the
-paper's, 0.99+), grains released at the top of the box as in the paper, a box
+protocol is, without cohesion, the paper's contact softened 50 times by the
+similarity rules (:func:`jaxdem.protocol.similarity.soften`: ``k_n = 20``
+N/m^1.5, damping rates divided by ``50^(2/5) = 4.78``, so the restitution of
+every impact is the paper's, 0.99+), and with cohesion the paper's contact
+itself (:func:`contact_softening`); in both, grains released at the top of the box as in the paper, a box
 8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
 to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
 settled) until the pile is static. What each of these trades does to the
@@ -25,33 +26,50 @@ from ..scales import box_geometry, feed_rate, time_step
 from ..scene import ConfigError, Scene
 from .similarity import soften
 
-SOFTENING = 50.0  # the fast protocol's k_n = 1e3 / 50 = 20 N/m^1.5
+SOFTENING = 50.0  # the fast protocol's k_n = 1e3 / 50 = 20 N/m^1.5 (non-cohesive points)
 
 PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0,
              cohesion_range=1e-4, gravity=10.0, box_width_factor=20.0, insertion="top",
              feed_rate=0.0, relax_threshold=1e-6, max_relax_time=1.0, dt_fraction=20.0,
              quench_damping=1.0, dtype="float64")
 
-
-def _fast() -> dict:
-    soft = soften(Scene(**PAPER), SOFTENING)
-    return dict(PAPER, k_n=soft.k_n, gamma_t=soft.gamma_t, box_width_factor=8.0,
-                feed_rate=5000.0, max_relax_time=0.4, quench_damping=100.0)
+# what the fast protocol changes besides the contact (same at every point)
+FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
+                     quench_damping=100.0)
 
 
-PRESETS = {"paper": PAPER, "fast": _fast()}
+def contact_softening(name: str, bond_number: float) -> float:
+    """The factor ``s`` by which a preset softens the paper's contact at ``bond_number``.
+
+    ``"fast"``: ``SOFTENING`` without cohesion, 1 (the paper's contact) with it. A
+    cohesive contact is not self-similar: the work to pull a bond apart from rest is
+    ``F_c (0.9 d_c + 0.6 delta_eq)`` with ``delta_eq = (F_c / k_n)^(2/3)`` the resting
+    overlap under the pull, which for the paper's grains is 10-40 times ``d_c``, so
+    the well deepens as ``s^(2/3)``: measured at d = 2, Bo_g = 1e4, the volume
+    fraction falls from 0.68 (paper) to 0.59 at ``s = 10`` and 0.51 at ``s = 50``.
+    """
+    return SOFTENING if name == "fast" and bond_number == 0 else 1.0
 
 
-def preset_fields(name: str) -> dict:
-    """The Scene fields a preset sets (a copy)."""
+def preset_fields(name: str, bond_number: float = 0.0) -> dict:
+    """The Scene fields a preset sets at ``bond_number`` (a copy)."""
     if name not in PRESETS:
         raise ConfigError(f"preset: expected one of {tuple(PRESETS)}, got {name!r}")
-    return dict(PRESETS[name])
+    fields = dict(PRESETS[name])
+    factor = contact_softening(name, bond_number)
+    if factor != 1.0:
+        soft = soften(Scene(**fields), factor)
+        fields.update(k_n=soft.k_n, gamma_t=soft.gamma_t)
+    return fields
+
+
+PRESETS = {"paper": PAPER, "fast": dict(PAPER, **FAST_PROTOCOL)}
 
 
 def preset_scene(name: str, **fields) -> Scene:
     """A :class:`Scene` from a preset, ``fields`` overriding it."""
-    return Scene(**{**preset_fields(name), **fields})
+    bond = float(fields.get("bond_number", 0.0))
+    return Scene(**{**preset_fields(name, bond), **fields})
 
 
 # ---- what a run costs ---------------------------------------------------------------
