@@ -23,8 +23,9 @@ SCENE = soften(jd.Scene(aspect_ratio=2.0, n_grains=30, seed=2, insertion="surfac
 QUENCH = 100.0  # contact damping x 100 once settled (restitution 0.99 -> ~0.4)
 
 
-def run(scene, steps=None):
-    runner = Runner.from_simulation(prepare_deposition(scene), chunk_steps=scene.chunk_steps)
+def run(scene, steps=None, progress=None):
+    runner = Runner.from_simulation(prepare_deposition(scene), chunk_steps=scene.chunk_steps,
+                                    progress=progress)
     if steps is None:
         runner.run_deposition()
     else:
@@ -34,7 +35,10 @@ def run(scene, steps=None):
 
 def test_quench_acts_only_after_settling_and_makes_the_pile_static():
     # the unquenched pile, settled by the paper's criterion, is not static yet
-    rest = run(SCENE)
+    names = ("position", "velocity", "angle", "angular_velocity")
+    chunks = {}  # step -> the unquenched grains at every chunk boundary
+    rest = run(SCENE, progress=lambda r: chunks.setdefault(
+        int(r.steps[0]), {k: np.asarray(getattr(r.state.grains, k)) for k in names}))
     settle = int(rest.state.feed.settle_step[0])
     assert bool(rest.state.feed.settled[0]) and settle > 0
     assert not bool(rest.state.feed.relaxed[0])
@@ -42,10 +46,9 @@ def test_quench_acts_only_after_settling_and_makes_the_pile_static():
     # up to the settling step the quenched run is the unquenched engine's, bit for bit
     chunk = SCENE.chunk_steps
     upto = (settle // chunk) * chunk
-    plain = run(SCENE, steps=upto)
     quenched = run(SCENE.replace(quench_damping=QUENCH), steps=upto)
-    for name in ("position", "velocity", "angle", "angular_velocity"):
-        np.testing.assert_array_equal(np.asarray(getattr(plain.state.grains, name)),
+    for name in names:
+        np.testing.assert_array_equal(chunks[upto][name],
                                       np.asarray(getattr(quenched.state.grains, name)))
     before = np.asarray(quenched.state.grains.position[0])
 

@@ -266,8 +266,8 @@ def test_shape_batches_run_each_group_in_its_own_shapes(tiny, tmp_path):
 
 
 def _worker_sweep(tiny):
-    """tiny.toml as a worker sweep: one point per batch, each in its own shapes;
-    Bo_g in {1e3, 2e3}, so two points share a static model (and its compiled
+    """tiny.toml as a worker sweep (24 grains): one point per batch, each in its own
+    shapes; Bo_g in {1e3, 2e3}, so two points share a static model (and its compiled
     program, which each device needs compiled for itself)."""
     # chunks of 10 steps: the interrupt below (both batches three chunks in) lands
     # early in the batches whatever the compile times (a cold cache in CI)
@@ -275,7 +275,8 @@ def _worker_sweep(tiny):
                        .replace("bond_number = [0, 1e3]", "bond_number = [1e3, 2e3]")
                        .replace("max_batch = 2", "max_batch = 1").replace("workers = 1",
                                                                            "workers = 2")
-                       .replace("chunk_steps = 50", "chunk_steps = 10"))
+                       .replace("chunk_steps = 50", "chunk_steps = 10")
+                       .replace("n_grains = 40", "n_grains = 24"))
 
 
 def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):

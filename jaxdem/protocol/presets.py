@@ -80,6 +80,8 @@ def preset_scene(name: str, **fields) -> Scene:
 ROD_STEPS_PER_SECOND = 0.5e6
 _FLOAT32_GAIN = 1.46
 _ROOM_LIMITED_FEED = 250.0  # [grains/s] insertions the room check lets through in an 8 d box
+# ... when the grains enter at the speed of the fall ("fall": 120 grains at d = 2 in 0.078 s)
+_ROOM_LIMITED_FALL_FEED = 1500.0
 
 
 class Projection(NamedTuple):
@@ -94,7 +96,8 @@ def projection(scene: Scene) -> Projection:
     and the whole relaxation allowance ``max_relax_time`` (an upper bound)."""
     ts = time_step(scene)
     w, g = scene.width, scene.gravity
-    rate = min(feed_rate(scene), _ROOM_LIMITED_FEED * scene.box_width_factor / 8.0)
+    room = _ROOM_LIMITED_FALL_FEED if scene.insertion == "fall" else _ROOM_LIMITED_FEED
+    rate = min(feed_rate(scene), room * scene.box_width_factor / 8.0)
     band, _ = box_geometry(scene)
     fall = math.sqrt(2.0 * band * w / g)
     simulated = scene.n_grains / rate + fall + scene.max_relax_time
