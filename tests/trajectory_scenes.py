@@ -1,0 +1,93 @@
+"""Reference trajectories: small float64 scenes that any change of the engine's
+speed must reproduce to round-off (``tests/test_trajectories.py``).
+
+Each scene is built from the public API only, so the same file runs against an
+older checkout of the package, which is how ``tests/data/trajectories.npz`` was
+written (by the engine before the speed work, commit 31ee2df):
+
+    PYTHONPATH=<old checkout> python tests/trajectory_scenes.py tests/data/trajectories.npz
+
+- ``cohesive``: a disturbed brick stack of d = 3 rods in a box, Bo_g = 1e4
+  (pair-shared cohesion), friction: contacts open, close and change slots;
+- ``deposition``: the fast preset, d = 2, Bo_g = 1e4 (contact-shared
+  cohesion), grains inserted inside the compiled loop, walls;
+- ``walls``: d = 10 rods thrown against the floor and side walls, friction,
+  no cohesion, the Gear integrator.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+import jaxdem as jd
+from jaxdem.model import box_walls
+
+STEPS = {"cohesive": 1000, "deposition": 3000, "walls": 1000}
+
+
+def _stack(n, d, rows, width):
+    """Rods of aspect ratio ``d`` in ``rows`` brick rows across ``width`` [w], touching."""
+    pos = []
+    for r in range(rows):
+        shift = 0.5 * (d + 0.05) if r % 2 else 0.0
+        x = 0.05 + 0.5 * d + shift
+        while x + 0.5 * d < width - 0.05 and len(pos) < n:
+            pos.append((x, 0.5 - 1e-3 + r * (1.0 - 1e-3)))
+            x += d + 0.05
+    return np.array(pos)
+
+
+def _configuration(scene, n, rows, speed, spin, seed, drift=(0.0, 0.0)):
+    d = scene.aspect_ratio
+    width = scene.box_width
+    pos = _stack(n, d, rows, width)
+    rng = np.random.default_rng(seed)
+    n = len(pos)
+    angle = rng.uniform(-0.01, 0.01, n) / d  # tips within 0.005 w of the row
+    velocity = np.asarray(drift) + rng.normal(0.0, speed, (n, 2))  # [m/s]
+    omega = rng.normal(0.0, spin, n)  # [rad/s]
+    top = float(pos[:, 1].max()) + d + 5.0
+    return jd.prepare_configuration(scene, pos, angle, velocity=velocity, angular_velocity=omega,
+                                    walls=box_walls(scene, top), extent=max(top, width) + 2.0)
+
+
+def simulation(name):
+    if name == "cohesive":
+        scene = jd.Scene(aspect_ratio=3.0, bond_number=1e4, cohesion_sharing="pair",
+                         box_width_factor=5.0, dtype="float64", seed=1)
+        return _configuration(scene, 16, 4, 0.02, 5.0, 1)
+    if name == "deposition":
+        scene = jd.preset_scene("fast", aspect_ratio=2.0, n_grains=40, bond_number=1e4)
+        return jd.prepare_deposition(scene)
+    if name == "walls":
+        scene = jd.Scene(aspect_ratio=10.0, box_width_factor=3.0, integrator="gear",
+                         dtype="float64", seed=2)
+        return _configuration(scene, 6, 3, 0.02, 2.0, 2, drift=(0.05, -0.05))
+    raise ValueError(name)
+
+
+def run(name):
+    """The scene's state after ``STEPS[name]`` steps, as numpy arrays."""
+    runner = jd.Runner.from_simulation(simulation(name), chunk_steps=500)
+    runner.advance(STEPS[name])
+    g = runner.state.grains
+    return {"position": np.asarray(g.position[0]), "angle": np.asarray(g.angle[0]),
+            "velocity": np.asarray(g.velocity[0]),
+            "angular_velocity": np.asarray(g.angular_velocity[0]),
+            "active": np.asarray(g.active[0]),
+            "touching": np.asarray(runner.state.touching[0]),
+            "rebuilds": np.asarray(runner.state.contacts.rebuilds[0])}
+
+
+def main(path):
+    out = {}
+    for name in STEPS:
+        for key, value in run(name).items():
+            out[f"{name}/{key}"] = value
+    np.savez_compressed(path, **out)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
