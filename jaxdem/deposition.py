@@ -19,6 +19,7 @@ from .geometry import Body, segment_distance
 from .state import Feed, Model, Params, SimState
 
 _ROOM = 0.1  # [w] clearance required at insertion
+_ROOM_CHUNK = 64  # grain slots per pass of the room check
 _SETTLED_SPEED = 0.5  # [sqrt(g w)] grains slower than this define the surface
 RELAX_FORCE = 1e-2  # relaxed: no grain's net force above this fraction of its weight
 
@@ -63,14 +64,9 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     y = y0 + a * jnp.abs(jnp.sin(angle)) + r
     velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
 
-    # room against every active grain
-    other = Body(grains.position[None, :, 0], grains.position[None, :, 1],
-                 jnp.cos(grains.angle)[None, :], jnp.sin(grains.angle)[None, :],
-                 grains.half_length[None, :], grains.radius[None, :])
     cand = Body(x[:, None], y[:, None], jnp.cos(angle)[:, None], jnp.sin(angle)[:, None],
                 jnp.full((m, 1), a, dtype), jnp.full((m, 1), r, dtype))
-    dist = segment_distance(cand, other)
-    clear = jnp.all((dist > r + grains.radius[None, :] + _ROOM) | ~grains.active[None, :], axis=1)
+    clear = _room(cand, grains, r)
     choice = jnp.argmax(clear)
     go = is_due & jnp.any(clear)
 
@@ -96,6 +92,35 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert,
                         last_insert=jnp.where(go, state.step, feed.last_insert))
     return state.replace(grains=grains, feed=feed)
+
+
+def _room(cand: Body, grains, r):
+    """(m,) bool: no active grain closer than ``r + R_j + _ROOM`` to each candidate.
+
+    Grains are visited in chunks of ``_ROOM_CHUNK`` slots up to the last active
+    one: slots fill in order, so early in a feed, where a crowded band makes the
+    insertion retry at every step, only the first chunks are checked (the test
+    itself is the same for every grain).
+    """
+    n = grains.active.shape[0]
+    size = min(_ROOM_CHUNK, n)
+    pad = -n % size
+    fields = [jnp.pad(f, (0, pad)) for f in (
+        grains.position[:, 0], grains.position[:, 1], jnp.cos(grains.angle),
+        jnp.sin(grains.angle), grains.half_length, grains.radius, grains.active)]
+    last = jnp.max(jnp.where(grains.active, jnp.arange(n) + 1, 0))
+    chunks = (last + size - 1) // size
+
+    def body(carry):
+        k, clear = carry
+        part = [jax.lax.dynamic_slice_in_dim(f, k * size, size) for f in fields]
+        other = Body(*(f[None, :] for f in part[:6]))
+        dist = segment_distance(cand, other)
+        ok = jnp.all((dist > r + part[5][None, :] + _ROOM) | ~part[6][None, :], axis=1)
+        return k + 1, clear & ok
+
+    start = (jnp.zeros((), chunks.dtype), jnp.ones(cand.x.shape[:1], bool))
+    return jax.lax.while_loop(lambda c: c[0] < chunks, body, start)[1]
 
 
 def kinetic_energy(state: SimState):

@@ -7,6 +7,9 @@ written (by the engine before the speed work, commit 31ee2df):
 
     PYTHONPATH=<old checkout> python tests/trajectory_scenes.py tests/data/trajectories.npz
 
+and ``python tests/trajectory_scenes.py --compare tests/data/trajectories.npz``
+prints how far this engine's states are from those.
+
 - ``cohesive``: a disturbed brick stack of d = 3 rods in a box, Bo_g = 1e4
   (pair-shared cohesion), friction: contacts open, close and change slots;
 - ``deposition``: the fast preset, d = 2, Bo_g = 1e4 (contact-shared
@@ -89,5 +92,17 @@ def main(path):
     np.savez_compressed(path, **out)
 
 
+def compare(path):
+    reference = np.load(path)
+    for name in STEPS:
+        now = run(name)
+        act = reference[f"{name}/active"]
+        diff = {k: float(np.max(np.abs(now[k][act] - reference[f"{name}/{k}"][act])))
+                for k in ("position", "angle", "velocity", "angular_velocity")}
+        print(f"{name} ({STEPS[name]} steps, {int(act.sum())} grains): max |dx| "
+              f"{diff['position']:.2e} w, |d angle| {diff['angle']:.2e}, |dv| "
+              f"{diff['velocity']:.2e} w/s, |d omega| {diff['angular_velocity']:.2e} rad/s")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1])
+    compare(sys.argv[2]) if sys.argv[1] == "--compare" else main(sys.argv[1])
