@@ -12,7 +12,8 @@ prints how far this engine's states are from those.
 
 - ``cohesive``: a disturbed brick stack of d = 3 rods in a box, Bo_g = 1e4
   (pair-shared cohesion), friction: contacts open, close and change slots;
-- ``deposition``: the fast preset, d = 2, Bo_g = 1e4 (contact-shared
+- ``deposition``: the fast protocol with the 50x softened contact (the fast
+  preset's contact without cohesion), d = 2, Bo_g = 1e4 (contact-shared
   cohesion), grains inserted inside the compiled loop, walls;
 - ``walls``: d = 10 rods thrown against the floor and side walls, friction,
   no cohesion, the Gear integrator.
@@ -62,7 +63,9 @@ def simulation(name):
                          box_width_factor=5.0, dtype="float64", seed=1)
         return _configuration(scene, 16, 4, 0.02, 5.0, 1)
     if name == "deposition":
-        scene = jd.preset_scene("fast", aspect_ratio=2.0, n_grains=40, bond_number=1e4)
+        soft = jd.preset_scene("fast", bond_number=0.0)
+        scene = jd.preset_scene("fast", aspect_ratio=2.0, n_grains=40, bond_number=1e4,
+                                k_n=soft.k_n, gamma_t=soft.gamma_t)
         return jd.prepare_deposition(scene)
     if name == "walls":
         scene = jd.Scene(aspect_ratio=10.0, box_width_factor=3.0, integrator="gear",
