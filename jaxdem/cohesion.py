@@ -18,9 +18,16 @@ main contact point:
     J^2 / (2 m*) + J v_n = dE,   1/m* = 1/m_i + 1/m_j + (l_i x n)^2 / I_i + (l_j x n)^2 / I_j,
 
 with the root that vanishes with ``dE``. Where the normal motion has less than
-``-dE`` to give, the relative normal velocity is stopped (``J = -m* v_n``). ``+J``
-on ``i`` and ``-J`` on ``j`` at one point: momentum and angular momentum are kept.
-What remains is velocity Verlet's bounded energy oscillation (``dt^2 F^2 / 8 m``).
+``-dE`` to give, the relative normal velocity is stopped (``J = -m* v_n``) and the
+part not taken, ``dE + m* v_n^2 / 2 < 0``, is owed: it is booked with the pair's
+energy (``E_1`` plus the debt is stored), so the next step's ``dE`` asks for it
+again until the pair's motion pays it. Without the debt the correction is a
+ratchet: a gain is always given, a loss only as far as ``v_n`` allows, so a grain
+vibrating in a contact whose ``dE`` swings both ways each period (``contact``
+sharing: slot weights that change with the configuration) is driven at the
+contact frequency, and no damping brings the pile to rest. ``+J`` on ``i`` and
+``-J`` on ``j`` at one point: momentum and angular momentum are kept. What
+remains is velocity Verlet's bounded energy oscillation (``dt^2 F^2 / 8 m``).
 """
 
 from __future__ import annotations
@@ -57,7 +64,9 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
             the step (``pair_energy`` NaN: a pair new to the list, left alone).
         terms: the cohesion terms of the forces at the end of the step.
     Returns:
-        ``grains`` with velocities and angular velocities corrected.
+        ``(grains, booked)``: ``grains`` with velocities and angular velocities
+        corrected, and the energy to store for the next step, (N, K) [kg w^2/s^2]:
+        the pair's cohesive energy plus what the impulse could not take (<= 0).
     """
     n = model.n_slots
     other = contacts.neighbors
@@ -101,6 +110,11 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
     sign = jnp.where(v_n >= 0, 1.0, -1.0)
     impulse = jnp.where(disc >= 0, m_star * (sign * root - v_n), -m_star * v_n)
     impulse = jnp.where((energy != 0) & grains.active[:, None], impulse, 0.0)
+    # kinetic energy the impulse puts in: all of ``energy`` where the root exists,
+    # -m* v_n^2 / 2 where the normal motion has less to give
+    given = jnp.where(disc >= 0, energy, -0.5 * m_star * v_n * v_n)
+    given = jnp.where(impulse != 0, given, 0.0)
+    owed = energy - given  # <= 0: what the pair still has to give back
 
     jx, jy = impulse * nx, impulse * ny
     dvx = jnp.sum(jx, axis=1) * inv_m
@@ -113,6 +127,7 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
     dvy = dvy + back[:, 1] * inv_m
     dw = dw + back[:, 2] * inv_i
     act = grains.active
-    return grains.replace(
+    corrected = grains.replace(
         velocity=jnp.where(act[:, None], vel + jnp.stack([dvx, dvy], axis=-1), vel),
         angular_velocity=jnp.where(act, omega + dw, omega))
+    return corrected, terms.energy + owed

@@ -112,7 +112,7 @@ class Contacts:
     neighbors: jnp.ndarray  # (N, K) int32: grain j > i (half list), wall N + w, N + n_w empty
     mirror: jnp.ndarray  # (N, K) int32: flat entries i * K + k naming grain j as partner, N K empty
     pair_spring: jnp.ndarray  # (N, K, 4) tangential spring xi per contact slot [w]
-    pair_energy: jnp.ndarray  # (N, K) cohesive energy at the last step [kg w^2/s^2], NaN unknown
+    pair_energy: jnp.ndarray  # (N, K) cohesive energy + switch debt, last step [kg w^2/s^2]; NaN unknown
     pair_load: jnp.ndarray  # (N, K, 4) cohesive force on i (x, y), torques on i and j, last step
     reference_ends: jnp.ndarray  # (N, 4) core endpoints at the last build [w]
     overflow: jnp.ndarray  # bool, some list or cell overflowed since the last check

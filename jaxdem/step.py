@@ -74,8 +74,8 @@ def make_step(model: Model):
         contacts = contacts.replace(pair_spring=f.contacts.spring)
         if model.cohesion:
             terms = f.contacts.cohesion
-            grains = cohesion_impulse(model, params, start.grains, grains, contacts, terms)
-            contacts = contacts.replace(pair_energy=terms.energy, pair_load=terms.load)
+            grains, booked = cohesion_impulse(model, params, start.grains, grains, contacts, terms)
+            contacts = contacts.replace(pair_energy=booked, pair_load=terms.load)
         state = state.replace(
             grains=grains,
             contacts=contacts,
