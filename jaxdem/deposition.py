@@ -149,8 +149,10 @@ def progress(params: Params, state: SimState) -> SimState:
     grain with a net force above ``relax_force`` of its weight (``RELAX_FORCE``,
     or what float32 can resolve: :func:`jaxdem.scales.relax_force`). Settled is
     the same with ``quench_threshold`` for the kinetic energy and no force
-    test, or ``quench_steps`` after the feed ended whatever the kinetic energy
-    (when set); it stays set once met and switches the quench on (:func:`quenched`).
+    test, or ``quench_steps`` after the feed ended whatever the kinetic energy (when
+    set; it includes the longest first fall, so no grain is quenched before its
+    first impact); it stays set once met and switches the quench on
+    (:func:`quenched`).
     """
     feed = state.feed
     ke = state.kinetic_energy
@@ -161,9 +163,9 @@ def progress(params: Params, state: SimState) -> SimState:
     g = state.grains
     landed = jnp.all(~g.active | (state.touching > 0))
     balanced = state.force_residual < params.relax_force
-    settled = (~feeding) & landed & (ke < params.quench_threshold * reference)
     late = (params.quench_steps >= 0) & (state.step - feed_end >= params.quench_steps)
-    settled = settled | ((~feeding) & late)
+    settled = ((~feeding) & landed & (ke < params.quench_threshold * reference)) | (
+        (~feeding) & late)
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
     state = _stalled(params, state, feeding)

@@ -24,7 +24,8 @@ from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .neighbors import build, empty_contacts
-from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision, release_height,  # noqa: F401
+from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision, first_fall_time,  # noqa: F401
+                     release_height,
                      dynamic_overlap, feed_rate, float32_spacing, grain_constants, relax_force,
                      resting_overlap, time_step, warn_unstable)
 from .scene import ConfigError, Scene
@@ -114,8 +115,9 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
         quench_damping=f(scene.quench_damping), quench_threshold=f(scene.quench_threshold),
-        quench_steps=jnp.asarray(int(math.ceil(scene.quench_after / dt)) if scene.quench_after > 0
-                                 else -1, jnp.int32),
+        quench_steps=jnp.asarray(
+            int(math.ceil((scene.quench_after + first_fall_time(scene)) / dt))
+            if scene.quench_after > 0 else -1, jnp.int32),
     )
 
 

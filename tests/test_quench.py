@@ -7,6 +7,8 @@ of several weights on some grains (overlaps of 1e-5 w make a vibration of 1e-5 w
 a force of order m g). The quench removes them without moving the packing.
 """
 
+import math
+
 import numpy as np
 
 import jaxdem as jd
@@ -68,16 +70,18 @@ def test_quench_acts_only_after_settling_and_makes_the_pile_static():
 
 
 def test_quench_after_starts_the_quench_at_a_set_time_whatever_the_kinetic_energy():
-    """``quench_after``: the quench starts that long after the feed ended even though
-    the kinetic energy is still far above ``quench_threshold`` (a threshold no pile
+    """``quench_after``: the quench starts that long after the last grain's first
+    impact (the feed's end plus the fall from the insertion height) even though the
+    kinetic energy is still far above ``quench_threshold`` (a threshold no pile
     reaches here, 1e-9 of the peak)."""
     scene = SCENE.replace(quench_damping=QUENCH, quench_threshold=1e-9, relax_threshold=1e-10,
-                          max_relax_time=0.02, quench_after=0.005)
+                          max_relax_time=0.05, quench_after=0.005)
     runner = run(scene)
     feed, dt = runner.state.feed, float(runner.params.dt[0])
     delay = (int(feed.settle_step[0]) - int(feed.feed_end_step[0])) * dt
     assert bool(feed.settled[0])
-    assert abs(delay - 0.005) <= dt
+    expect = 0.005 + math.sqrt(2 * scene.drop_height * scene.width / scene.gravity)
+    assert abs(delay - expect) <= dt
     off = run(scene.replace(quench_after=0.0))
     assert not bool(off.state.feed.settled[0]) and int(off.state.feed.settle_step[0]) == -1
 

@@ -3,7 +3,10 @@ speed must reproduce to round-off (``tests/test_trajectories.py``).
 
 Each scene is built from the public API only, so the same file runs against an
 older checkout of the package, which is how ``tests/data/trajectories.npz`` was
-written (by the engine before the speed work, commit 31ee2df):
+written (first by the engine before the speed work, commit 31ee2df; the speed work
+reproduced it bit for bit; re-written once the cohesion switch kept its debt, a
+change of physics that moves the ``cohesive`` scene by 0.05 w in 1,000 steps and
+leaves the other two bit for bit):
 
     PYTHONPATH=<old checkout> python tests/trajectory_scenes.py tests/data/trajectories.npz
 
