@@ -92,12 +92,7 @@ def _stages(model, params, contacts):
         live = g.live & valid[..., None]
         w = geometry.pair_weights(g, 0.0, bi.r + bj.r)
         ex = lambda a: a[..., None]  # noqa: E731
-        lix, liy = g.px - ex(bi.x), g.py - ex(bi.y)
-        ljx, ljy = g.px - ex(bj.x), g.py - ex(bj.y)
-        vrx = ex(vi[0]) - ex(vi[2]) * liy - (ex(vj[0]) - ex(vj[2]) * ljy)
-        vry = ex(vi[1]) + ex(vi[2]) * lix - (ex(vj[1]) + ex(vj[2]) * ljx)
-        v_n = vrx * g.nx + vry * g.ny
-        v_t = -vrx * g.ny + vry * g.nx
+        _, _, _, _, v_n, v_t = forces.slot_velocities(g, bi, bj, vi, vj)
         overlap = jnp.where(live, g.overlap, -jnp.inf)
         f_n = hertz_normal_force(overlap, v_n, ex(m_eff), params.k_n, params.gamma_n)
         out = jnp.sum(f_n * w * (g.nx + g.ny + g.px + g.py))

@@ -121,6 +121,18 @@ def _cohesion(model: Model, params: Params, g, valid, live, weights, bi: Body, b
     return pull, cohesion_force * cohesion_potential(gap, d_c)
 
 
+def slot_velocities(g, bi: Body, bj: Body, vi, vj):
+    """Lever arms ``l_i, l_j`` [w] of the slots' contact points and the relative
+    velocity of i with respect to j there, along the normal (> 0 separating) and
+    the tangent ``t = (-n_y, n_x)`` [w/s]; ``vi``/``vj`` are ``(vx, vy, omega)``."""
+    ex = lambda a: a[..., None]  # noqa: E731
+    lix, liy = g.px - ex(bi.x), g.py - ex(bi.y)
+    ljx, ljy = g.px - ex(bj.x), g.py - ex(bj.y)
+    vrx = ex(vi[0]) - ex(vi[2]) * liy - (ex(vj[0]) - ex(vj[2]) * ljy)
+    vry = ex(vi[1]) + ex(vi[2]) * lix - (ex(vj[1]) + ex(vj[2]) * ljx)
+    return lix, liy, ljx, ljy, vrx * g.nx + vry * g.ny, -vrx * g.ny + vry * g.nx
+
+
 def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff,
                  cohesion_force, spring, valid, partner, mirror):
     """Forces on i from body j at the four slots (broadcast over the batch shape).
@@ -133,16 +145,8 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     reach = params.cohesion_range if model.cohesion else 0.0
     weights = pair_weights(g, reach, bi.r + bj.r)
 
-    # relative velocity of i with respect to j at the contact point
-    ex = lambda a: a[..., None]  # noqa: E731
-    lix, liy = g.px - ex(bi.x), g.py - ex(bi.y)
-    ljx, ljy = g.px - ex(bj.x), g.py - ex(bj.y)
-    vrx = ex(vi[0]) - ex(vi[2]) * liy - (ex(vj[0]) - ex(vj[2]) * ljy)
-    vry = ex(vi[1]) + ex(vi[2]) * lix - (ex(vj[1]) + ex(vj[2]) * ljx)
-    v_n = vrx * g.nx + vry * g.ny
-    v_t = -vrx * g.ny + vry * g.nx  # along t = (-n_y, n_x)
-
-    m = ex(m_eff)
+    lix, liy, ljx, ljy, v_n, v_t = slot_velocities(g, bi, bj, vi, vj)
+    m = m_eff[..., None]
     gamma_n = params.gamma_n if model.damping else 0.0
     overlap = jnp.where(live, g.overlap, -jnp.inf)
     touching = overlap > 0

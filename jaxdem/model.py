@@ -24,10 +24,10 @@ from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .neighbors import build, empty_contacts
-from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision, first_fall_time,  # noqa: F401
-                     release_height,
-                     dynamic_overlap, feed_rate, float32_spacing, grain_constants, relax_force,
-                     resting_overlap, time_step, warn_unstable)
+from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
+                     dynamic_overlap, feed_rate, first_fall_time, float32_spacing,
+                     grain_constants, relax_force, release_height, resting_overlap, time_step,
+                     warn_unstable)
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
 from .state import Grains, Model, Params, SimState

@@ -81,9 +81,9 @@ class Scene:
         quench_after: [s] the quench also starts this long after the last grain's
             first impact (the feed's end plus the longest fall from the insertion
             height, :func:`jaxdem.scales.first_fall_time`), whatever the kinetic
-            energy (0, default: no time trigger). A cohesive
-            pile of nearly elastic grains rings on its bonds (kinetic energy at
-            1e-3 to 1e-1 of its peak for seconds) and never meets the threshold.
+            energy (0, default: no time trigger). A cohesive pile of nearly
+            elastic grains rings on its bonds (kinetic energy at 1e-3 to 1e-1 of
+            its peak for seconds) and never meets the threshold.
         seed: PRNG seed; the same seed reproduces a run exactly.
     Numerics:
         integrator: ``"verlet"`` (velocity Verlet) or ``"gear"`` (fifth-order

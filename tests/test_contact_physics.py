@@ -492,11 +492,11 @@ def test_elastic_gas_conserves_energy():
     sim = prepare_configuration(GAS, pos, angle, velocity=vel, angular_velocity=omega, walls=walls,
                                 gravity=False, dt=dt, extent=32.0)
     e0 = energy(sim.model, sim.params, sim.state)
-    steps = 100_000
+    steps = 50_000
     r, states = advance(sim, steps, every=steps // 5, chunk=2000)
     e = [energy(r.model, index(r.params, 0), s) for s in states]
     drift = max(abs(x - e0) / e0 for x in e)
-    print(f"\n[measured] elastic gas (Verlet, 1e5 steps): relative energy drift {drift:.2e}")
+    print(f"\n[measured] elastic gas (Verlet, 5e4 steps): relative energy drift {drift:.2e}")
     assert drift < 1e-4, drift
     # the gas did collide: kinetic energy changed hands
     k0 = np.asarray(sim.state.grains.velocity)

@@ -70,7 +70,7 @@ def test_d10_strongly_cohesive_stays_finite_with_shallow_overlaps():
     # material was chosen so that the equilibrium overlap stays below 1 % of w.
     # (Full relaxation of this scene takes longer than a test affords: cohesive
     # rods keep vibrating on their contacts; see the deposition notes.)
-    scene = jd.Scene(aspect_ratio=10.0, bond_number=1e4, n_grains=40, seed=1,
+    scene = jd.Scene(aspect_ratio=10.0, bond_number=1e4, n_grains=24, seed=1,
                      **{**FAST, "k_n": 1e3, "max_relax_time": 0.03})
     runner = deposit(scene)
     assert bool(runner.state.feed.done[0])

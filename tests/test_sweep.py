@@ -6,10 +6,12 @@ grains each, two points per device and batch). One straight-through run of it
 (module fixture) is the reference for every comparison.
 
 Bit-for-bit equality holds between programs with the same per-device batch:
-XLA's CPU code for a batch of one and a batch of two differ in roundoff (one
-ulp first seen near step 1200 of this grid), which a deposition amplifies
-about tenfold every 250 steps. So a point alone with B = 1 is compared step by
-step over a short horizon, and alone in its own batch (copies of itself, the
+XLA's CPU code for a batch of one and a batch of two differ in roundoff, which a
+deposition amplifies about tenfold every 250 steps (with grains dropped at rest
+2 w above the surface the first ulp appeared near step 1200 of this grid; with the
+grid's "fall" insertion the grains meet sooner and faster, and the difference
+passes the float32 tolerance near step 650). So a point alone with B = 1 is
+compared step by step over a short horizon, and alone in its own batch (copies of itself, the
 sweep's compiled program) over the whole run; the sharded run (one batch of
 four, two per device) against the unsharded one (two batches of two).
 Subprocesses share the persistent compilation cache of tests/conftest.py.
@@ -100,7 +102,7 @@ def _same_measurements(found: dict, data: dict, i: int, j: int, what: str):
                                        err_msg=f"{what}: {key}")
 
 
-HORIZON = 1000  # steps
+HORIZON = 500  # steps
 
 
 def test_every_point_equals_the_point_run_alone(tiny, straight):

@@ -6,8 +6,8 @@ protocol is, without cohesion, the paper's contact softened 50 times by the
 similarity rules (:func:`jaxdem.protocol.similarity.soften`: ``k_n = 20``
 N/m^1.5, damping rates divided by ``50^(2/5) = 4.78``, so the restitution of
 every impact is the paper's, 0.99+), and with cohesion the paper's contact
-itself (:func:`contact_softening`); in both, grains released at the top of the box as in the paper, a box
-8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
+itself (:func:`contact_softening`); in both, grains released at the top of the
+box as in the paper, a box 8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
 to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
 settled) until the pile is static. What each of these trades does to the
 paper's observables is measured in ``benchmarks/protocol_fidelity.py`` (the
@@ -68,7 +68,8 @@ PRESETS = {"paper": PAPER, "fast": dict(PAPER, **FAST_PROTOCOL)}
 
 def preset_scene(name: str, **fields) -> Scene:
     """A :class:`Scene` from a preset, ``fields`` overriding it."""
-    bond = float(fields.get("bond_number", 0.0))
+    bond = fields.get("bond_number", 0.0)
+    bond = bond if isinstance(bond, (int, float)) else 0.0  # Scene names a bad value
     return Scene(**{**preset_fields(name, bond), **fields})
 
 
