@@ -8,7 +8,6 @@ above the surface (``"fall"``).
 
 import math
 
-import numpy as np
 import pytest
 
 import jaxdem as jd

@@ -10,7 +10,7 @@ from jaxdem import cli
 from jaxdem.model import prepare_deposition
 from jaxdem.protocol.presets import SOFTENING, preset_fields, preset_scene, projection
 from jaxdem.runner import Runner
-from jaxdem.scene import ConfigError, Scene
+from jaxdem.scene import ConfigError
 from jaxdem.sweep_file import parse_sweep
 
 
