@@ -148,7 +148,7 @@ def parts(runner, steps):
     def checks(g):
         s = state.replace(grains=g)
         s = s.replace(force_residual=force_residual(model, params, g, f_end.force))
-        s = _checks(params, s, f_end.contacts)
+        s = _checks(params, s, f_end)
         s = s.replace(kinetic_energy=deposition.kinetic_energy(s))
         if model.deposition:
             s = deposition.progress(params, s)

@@ -106,9 +106,24 @@ def _stall_steps(a: dict):
                       np.ceil(STALL_TIME / a["params.dt"]).astype(np.int32)).astype(np.int32)
 
 
+def _occupied(a: dict):
+    """(B,) counts and (B, N K) flat indices of the occupied list entries (the pair
+    list of an older checkpoint: its model has no pair capacity, so ``P = N K``)."""
+    neighbors = a["state.contacts.neighbors"]
+    b, n, k = neighbors.shape
+    used = neighbors.reshape(b, n * k) < n + a["params.wall_x"].shape[-1]
+    # row-major order: the occupied entries first, each batch row padded with N K
+    order = np.argsort(~used, axis=1, kind="stable").astype(np.int32)
+    pairs = np.where(np.take_along_axis(used, order, axis=1), order, n * k).astype(np.int32)
+    return np.sum(used, axis=1).astype(np.int32), pairs
+
+
 # leaves added after checkpoints were first written, and the value that reproduces the
-# older engine's behaviour (quench off; a stalled feed counted from the resume)
+# older engine's behaviour (quench off; a stalled feed counted from the resume; the
+# pair list of the occupied entries recomputed from the list)
 UPGRADES = {
+    "state.contacts.pairs": lambda a: _occupied(a)[1],
+    "state.contacts.max_pairs": lambda a: _occupied(a)[0],
     "params.quench_damping": lambda a: np.ones_like(a["params.dt"]),
     "params.quench_threshold": lambda a: np.full_like(a["params.dt"], 1e-3),
     "params.stall_steps": _stall_steps,

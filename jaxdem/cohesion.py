@@ -34,70 +34,82 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .forces import CohesionTerms, gather_mirrored
-
-ROUNDOFF = 64.0  # corrections below this many ulps of the pair's energy scale are dropped
+from .forces import CohesionTerms
+from .pairs import Entries, whole_list
 from .state import Contacts, Grains, Model, Params
 
+ROUNDOFF = 64.0  # corrections below this many ulps of the pair's energy scale are dropped
 
-def _pair_work(model: Model, start: Grains, end: Grains, other, old_load, new_load):
-    """Trapezoid work of the cohesive loads over the step, (N, K) [kg w^2/s^2]."""
+
+def _pair_work(model: Model, start: Grains, end: Grains, row, other, old_load, new_load):
+    """Trapezoid work of the cohesive loads over the step, per entry [kg w^2/s^2]."""
     n = model.n_slots
     is_grain = other < n
     j = jnp.minimum(other, n - 1)
     dx = end.position - start.position
     dth = end.angle - start.angle
-    ddx = dx[:, None, 0] - jnp.where(is_grain, dx[j, 0], 0.0)
-    ddy = dx[:, None, 1] - jnp.where(is_grain, dx[j, 1], 0.0)
+    ddx = dx[row, 0] - jnp.where(is_grain, dx[j, 0], 0.0)
+    ddy = dx[row, 1] - jnp.where(is_grain, dx[j, 1], 0.0)
     dthj = jnp.where(is_grain, dth[j], 0.0)
     q = 0.5 * (old_load + new_load)
-    return q[..., 0] * ddx + q[..., 1] * ddy + q[..., 2] * dth[:, None] + q[..., 3] * dthj
+    return q[..., 0] * ddx + q[..., 1] * ddy + q[..., 2] * dth[row] + q[..., 3] * dthj
 
 
 def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains,
                      contacts: Contacts, terms: CohesionTerms) -> Grains:
-    """Velocities after the switch impulses of one step.
+    """Velocities after the switch impulses of one step, over the whole ``(N, K)`` list.
 
     Args:
         start, grains: the grains at the start and at the end of the step.
         contacts: the list with the pairs' cohesive energies and loads of the start of
             the step (``pair_energy`` NaN: a pair new to the list, left alone).
-        terms: the cohesion terms of the forces at the end of the step.
+        terms: the cohesion terms of the forces at the end of the step, (N, K).
     Returns:
         ``(grains, booked)``: ``grains`` with velocities and angular velocities
         corrected, and the energy to store for the next step, (N, K) [kg w^2/s^2]:
         the pair's cohesive energy plus what the impulse could not take (<= 0).
     """
+    return switch_impulse(model, params, start, grains, whole_list(model, contacts),
+                          contacts.pair_energy, contacts.pair_load, terms)
+
+
+def switch_impulse(model: Model, params: Params, start: Grains, grains: Grains, e: Entries,
+                   old, old_load, terms: CohesionTerms) -> Grains:
+    """:func:`cohesion_impulse` over the list entries ``e`` (batch shape of ``e.other``).
+
+    ``old`` and ``old_load`` (batch, batch + (4,)) are the entries' stored energies
+    and loads of the start of the step, ``terms`` the cohesion terms (batch) at its
+    end. Returns the corrected grains and the entries' energies to store (batch).
+    """
     n = model.n_slots
-    other = contacts.neighbors
+    row, other = e.row, e.other
     is_grain = other < n
     j = jnp.minimum(other, n - 1)
     pos, vel, omega = grains.position, grains.velocity, grains.angular_velocity
     inv_m = 1.0 / grains.mass
     inv_i = 1.0 / grains.inertia
     nx, ny = terms.nx, terms.ny
-    lix, liy = terms.px - pos[:, 0, None], terms.py - pos[:, 1, None]
+    lix, liy = terms.px - pos[row, 0], terms.py - pos[row, 1]
     ljx, ljy = terms.px - pos[j, 0], terms.py - pos[j, 1]
     arm_i = lix * ny - liy * nx  # l x n
     arm_j = ljx * ny - ljy * nx
-    inv_mass = (inv_m[:, None] + inv_i[:, None] * arm_i**2
+    inv_mass = (inv_m[row] + inv_i[row] * arm_i**2
                 + jnp.where(is_grain, inv_m[j] + inv_i[j] * arm_j**2, 0.0))
-    vix = vel[:, 0, None] - omega[:, None] * liy
-    viy = vel[:, 1, None] + omega[:, None] * lix
+    vix = vel[row, 0] - omega[row] * liy
+    viy = vel[row, 1] + omega[row] * lix
     vjx = jnp.where(is_grain, vel[j, 0] - omega[j] * ljy, 0.0)
     vjy = jnp.where(is_grain, vel[j, 1] + omega[j] * ljx, 0.0)
     v_n = (vix - vjx) * nx + (viy - vjy) * ny  # > 0 separating
 
-    old = contacts.pair_energy
     known = jnp.isfinite(old)
     exact = jnp.where(known, old, terms.energy) - terms.energy
-    work = _pair_work(model, start, grains, other, contacts.pair_load, terms.load)
+    work = _pair_work(model, start, grains, row, other, old_load, terms.load)
     energy = jnp.where(known & (terms.force > 0), exact - work, 0.0)
     # below the round-off of the energies and of the work (F_c times the coordinate
     # spacing: float32 at rest) a correction would only feed noise in; a real
     # crossing is O(F_c v dt), far above it
     eps = jnp.finfo(energy.dtype).eps
-    extent = jnp.maximum(jnp.max(jnp.abs(pos), axis=1), 1.0)[:, None]
+    extent = jnp.maximum(jnp.max(jnp.abs(pos), axis=1), 1.0)[row]
     resolution = ROUNDOFF * eps * (jnp.abs(terms.energy) + jnp.abs(jnp.where(known, old, 0.0))
                                    + terms.force * extent)
     energy = jnp.where(jnp.abs(energy) > resolution, energy, 0.0)
@@ -109,7 +121,7 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
     # J = m* (-v_n + sign(v_n) root): the root that vanishes with the energy
     sign = jnp.where(v_n >= 0, 1.0, -1.0)
     impulse = jnp.where(disc >= 0, m_star * (sign * root - v_n), -m_star * v_n)
-    impulse = jnp.where((energy != 0) & grains.active[:, None], impulse, 0.0)
+    impulse = jnp.where((energy != 0) & grains.active[row], impulse, 0.0)
     # kinetic energy the impulse puts in: all of ``energy`` where the root exists,
     # -m* v_n^2 / 2 where the normal motion has less to give
     given = jnp.where(disc >= 0, energy, -0.5 * m_star * v_n * v_n)
@@ -117,12 +129,13 @@ def cohesion_impulse(model: Model, params: Params, start: Grains, grains: Grains
     owed = energy - given  # <= 0: what the pair still has to give back
 
     jx, jy = impulse * nx, impulse * ny
-    dvx = jnp.sum(jx, axis=1) * inv_m
-    dvy = jnp.sum(jy, axis=1) * inv_m
-    dw = jnp.sum(impulse * arm_i, axis=1) * inv_i
     # the partner's share, gathered in a fixed order (no scatter)
     back = jnp.stack([-jx, -jy, -impulse * arm_j], axis=-1)
-    back = gather_mirrored(contacts.mirror, jnp.where(is_grain[..., None], back, 0.0))
+    own, back = e.sums(jnp.stack([jx, jy, impulse * arm_i], axis=-1),
+                       jnp.where(is_grain[..., None], back, 0.0))
+    dvx = own[:, 0] * inv_m
+    dvy = own[:, 1] * inv_m
+    dw = own[:, 2] * inv_i
     dvx = dvx + back[:, 0] * inv_m
     dvy = dvy + back[:, 1] * inv_m
     dw = dw + back[:, 2] * inv_i

@@ -21,6 +21,7 @@ from .contact import (cohesion_fraction, cohesion_potential, hertz_normal_force,
                       tangential_force)
 from .geometry import N_SLOTS, Body, pair_weights, segments_cross, slot_geometry
 from .neighbors import all_bodies
+from .pairs import Entries, gather_mirrored, whole_list  # noqa: F401 (gather_mirrored: re-export)
 from .state import Contacts, Grains, Model, Params
 
 _FAR_GAP = 1e3  # [w] gap given to masked slots (finite: no inf - inf in the pair gap)
@@ -63,7 +64,9 @@ class SystemForces(NamedTuple):
     force: jnp.ndarray  # (N, 2) total force incl. gravity [kg w/s^2]
     torque: jnp.ndarray  # (N,) [kg w^2/s^2]
     touching: jnp.ndarray  # (N,) int32, bodies (grains and walls) in contact with i
-    contacts: ContactForces  # per list entry and slot, (N, K, 4)
+    contacts: ContactForces  # per evaluated entry and slot: (N, K, 4) or (P, 4)
+    deepest: jnp.ndarray  # (N,) largest overlap over the grain's row [w], -inf if none
+    crossing: jnp.ndarray  # (N,) bool: some entry of the grain's row has crossing cores
 
 
 def _inherit_springs(spring, touching, g, lobe_length):
@@ -194,20 +197,26 @@ def _body_arrays(model: Model, params: Params, grains: Grains):
     return bodies, vel, inv_mass, mass, cohesive
 
 
-def _forces_against(model: Model, params: Params, grains: Grains, other, spring, mirror=None):
-    """Slot forces on every grain from the bodies ``other`` (N, M) indexes (walls included)."""
+def _forces_against(model: Model, params: Params, grains: Grains, other, spring, mirror=None,
+                    row=None):
+    """Slot forces on grains ``row`` from the bodies ``other`` indexes (walls included).
+
+    ``other`` is ``(N, M)`` with ``row`` None (row ``i`` is grain ``i``), or any batch
+    shape with ``row`` the grain of each entry; ``spring`` is ``other``'s shape + (4,).
+    """
     n = model.n_slots
     empty = n + model.n_walls
     bodies, vel, inv_mass, mass, cohesive = _body_arrays(model, params, grains)
-    valid = (other < empty) & grains.active[:, None]
+    of_i = (lambda f: f[:n, None]) if row is None else (lambda f: f[row])  # noqa: E731
+    valid = (other < empty) & of_i(grains.active)
     j = jnp.minimum(other, empty - 1)
-    bi = Body(*(f[:n, None] for f in bodies))
+    bi = Body(*(of_i(f) for f in bodies))
     bj = Body(*(f[j] for f in bodies))
-    vi = tuple(v[:n, None] for v in vel)
+    vi = tuple(of_i(v) for v in vel)
     vj = tuple(v[j] for v in vel)
-    m_eff = 1.0 / (inv_mass[:n, None] + inv_mass[j])
+    m_eff = 1.0 / (of_i(inv_mass) + inv_mass[j])
     # F_c = Bo_g g m with m the lighter body's mass (the grain's, against a wall)
-    f_c = params.cohesion_acceleration * jnp.minimum(mass[:n, None], mass[j]) * cohesive[j]
+    f_c = params.cohesion_acceleration * jnp.minimum(of_i(mass), mass[j]) * cohesive[j]
     f_c = jnp.where(valid, f_c, 0.0)
     partner = jnp.where(valid & (other < n), other, n).astype(jnp.int32)
     if mirror is None:  # no grain partners (walls)
@@ -244,13 +253,6 @@ def contact_forces(model: Model, params: Params, grains: Grains, contacts: Conta
     return pair, wall
 
 
-def gather_mirrored(mirror, mirrored):
-    """``sum`` over the entries naming each grain of ``mirrored`` (N, M, ...), (N, ...)."""
-    flat = mirrored.reshape((-1,) + mirrored.shape[2:])
-    flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
-    return jnp.sum(flat[mirror], axis=1)
-
-
 def on_grains(c: ContactForces, own, mirrored):
     """Per-grain sums of an entry quantity: ``own`` (N, M) to the row's grain,
     ``mirrored`` (N, M) to the partner (none for walls and empty entries), (N,)."""
@@ -273,20 +275,27 @@ def moments(c: ContactForces, position):
     return out[0], out[1]
 
 
-def system_forces(model: Model, params: Params, grains: Grains, contacts: Contacts) -> SystemForces:
-    """Total force (gravity included) and torque on every slot; zero where inactive."""
-    c = list_forces(model, params, grains, contacts)
+def system_forces(model: Model, params: Params, grains: Grains, contacts: Contacts,
+                  entries: Entries = None) -> SystemForces:
+    """Total force (gravity included) and torque on every slot; zero where inactive.
+
+    ``entries`` are the list entries evaluated: the whole ``(N, K)`` list by
+    default, or the occupied ones (:func:`jaxdem.pairs.occupied`, the step's).
+    """
+    e = whole_list(model, contacts) if entries is None else entries
+    c = _forces_against(model, params, grains, e.other, e.take(contacts.pair_spring),
+                        contacts.mirror, None if e.dense else e.row)
     pos = grains.position
-    fx_e, fy_e = jnp.sum(c.fx, axis=2), jnp.sum(c.fy, axis=2)  # (N, K) on the row's grain
-    lx, ly = c.px - pos[:, 0, None, None], c.py - pos[:, 1, None, None]
-    torque_i = jnp.sum(lx * c.fy - ly * c.fx, axis=2)
+    fx_e, fy_e = jnp.sum(c.fx, axis=-1), jnp.sum(c.fy, axis=-1)  # on the row's grain
+    lx, ly = c.px - pos[e.row, 0][..., None], c.py - pos[e.row, 1][..., None]
+    torque_i = jnp.sum(lx * c.fy - ly * c.fx, axis=-1)
     j = jnp.minimum(c.partner, model.n_slots - 1)
     ljx, ljy = c.px - pos[j, 0][..., None], c.py - pos[j, 1][..., None]
-    torque_j = -jnp.sum(ljx * c.fy - ljy * c.fx, axis=2)
+    torque_j = -jnp.sum(ljx * c.fy - ljy * c.fx, axis=-1)
     touch = jnp.any(c.touching, axis=-1).astype(fx_e.dtype)
     # the partner's share in one gather: -F, its torque, and the contact count
-    mirrored = gather_mirrored(c.mirror, jnp.stack([-fx_e, -fy_e, torque_j, touch], -1))
-    own = jnp.sum(jnp.stack([fx_e, fy_e, torque_i, touch], -1), axis=1)
+    own, mirrored = e.sums(jnp.stack([fx_e, fy_e, torque_i, touch], -1),
+                           jnp.stack([-fx_e, -fy_e, torque_j, touch], -1))
     fx, fy, torque, touching = (own + mirrored).T
     if model.gravity:
         fy = fy - grains.mass * params.gravity
@@ -294,4 +303,6 @@ def system_forces(model: Model, params: Params, grains: Grains, contacts: Contac
     force = jnp.where(active[:, None], jnp.stack([fx, fy], axis=-1), 0.0)
     torque = jnp.where(active, torque, 0.0)
     touching = jnp.where(active, jnp.round(touching), 0).astype(jnp.int32)
-    return SystemForces(force, torque, touching, c)
+    deepest = e.row_max(jnp.max(c.overlap, axis=-1), -jnp.inf)
+    crossing = e.row_max(c.crossing.astype(jnp.int32), 0) > 0
+    return SystemForces(force, torque, touching, c, deepest, crossing)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import integrators
+from . import integrators, pairs
 from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
@@ -190,6 +190,9 @@ def _deposition_parts(scene: Scene):
     cell = scene.aspect_ratio + scene.skin
     walls = box_walls(scene, top)
     model = _static_model(scene, scene.n_grains, len(walls), cell, top, deposition=True)
+    # half of the list's entries before anything is measured (a settled pile of
+    # rods fills about a third; the pair list grows on overflow)
+    model = model.with_capacity(pair_capacity=model.n_slots * model.capacity // 2)
     return model, make_params(scene, walls, ts.dt, cell, band)
 
 
@@ -226,6 +229,7 @@ def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
         n_slots=max(m.n_slots for m in models),
         capacity=max(m.capacity for m in models),
         cell_capacity=max(m.cell_capacity for m in models),
+        pair_capacity=max(m.pair_capacity for m in models),
         grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
         cohesion=any(m.cohesion for m in models),
         friction=any(m.friction for m in models),
@@ -288,9 +292,11 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     # compiled: op-by-op dispatch of these two costs ~20 s per new grain count
     contacts = _build_jit(model, params, grains, state.contacts)
     need = int(math.ceil(1.25 * int(contacts.max_neighbors))) + 2
-    if not scene.neighbor_capacity and need != model.capacity:
-        # size the list from the measured occupancy plus a margin (it grows on overflow)
-        model = model.with_capacity(capacity=need)
+    capacity = model.capacity if scene.neighbor_capacity else need
+    pair_capacity = pairs.sized(int(contacts.max_pairs))
+    if (capacity, pair_capacity) != (model.capacity, model.pair_capacity):
+        # size the lists from the measured occupancy plus a margin (they grow on overflow)
+        model = model.with_capacity(capacity=capacity, pair_capacity=pair_capacity)
         state = _initial_state(model, grains, scene.seed, dtype)
         contacts = _build_jit(model, params, grains, state.contacts)
     state = state.replace(contacts=contacts)

@@ -9,8 +9,9 @@ less than ``skin / 2`` since the build: every point of a segment is a convex
 combination of its endpoints, so no segment distance can then have shrunk by
 more than ``skin``.
 
-Capacities are static (:class:`jaxdem.state.Model`). An overflowing list or cell
-sets ``Contacts.overflow``; the runner re-allocates on the host and re-runs the
+Each build also compacts the occupied entries into the flat pair list the step
+evaluates (:mod:`jaxdem.pairs`). Capacities are static (:class:`jaxdem.state.Model`).
+An overflowing list, pair list or cell sets ``Contacts.overflow``; the runner re-allocates on the host and re-runs the
 chunk, so a contact is never silently missing. Tangential springs are carried
 across a rebuild by matching neighbour indices, never list slots.
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import pairs
 from .geometry import Body, N_SLOTS, segment_distance
 from .state import Contacts, Grains, Model, Params
 
@@ -64,10 +66,12 @@ def empty_contacts(model: Model, dtype) -> Contacts:
         pair_spring=jnp.zeros((n, k, N_SLOTS), dtype),
         pair_energy=jnp.full((n, k), jnp.nan, dtype),
         pair_load=jnp.zeros((n, k, 4), dtype),
+        pairs=jnp.full((pairs.capacity(model),), n * k, jnp.int32),
         reference_ends=jnp.full((n, 4), _FAR, dtype),
         overflow=jnp.array(False),
         max_neighbors=jnp.array(0, jnp.int32),
         max_cell=jnp.array(0, jnp.int32),
+        max_pairs=jnp.array(0, jnp.int32),
         rebuilds=jnp.array(0, jnp.int32),
     )
 
@@ -171,17 +175,21 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
 
     mirror, max_mirrored = mirror_table(model, neighbors)
     max_count = jnp.maximum(jnp.max(count), max_mirrored)
-    overflow = old.overflow | (max_count > k) | (max_cell > model.cell_capacity)
+    total = jnp.sum(count)  # occupied entries a list without row limit would hold
+    overflow = (old.overflow | (max_count > k) | (max_cell > model.cell_capacity)
+                | (total > pairs.capacity(model)))
     return Contacts(
         neighbors=neighbors,
         mirror=mirror,
         pair_spring=pair_spring,
         pair_energy=pair_energy,
         pair_load=pair_load,
+        pairs=pairs.compact(model, neighbors),
         reference_ends=core_ends(grains),
         overflow=overflow,
         max_neighbors=jnp.maximum(old.max_neighbors, max_count.astype(jnp.int32)),
         max_cell=jnp.maximum(old.max_cell, max_cell.astype(jnp.int32)),
+        max_pairs=jnp.maximum(old.max_pairs, total.astype(jnp.int32)),
         rebuilds=old.rebuilds + 1,
     )
 

@@ -3,7 +3,7 @@
 This is the only module that crosses the host/device boundary during a run.
 State always carries a leading batch axis ``B`` (``B = 1`` for a single scene).
 After each chunk the host reads a handful of scalars: neighbour overflow (the
-list is re-allocated larger and the chunk re-run from its start), blow-ups
+lists are re-allocated larger and the chunk re-run from its start), blow-ups
 (raised as :class:`~jaxdem.errors.SimulationError` with step, grain and cause)
 and, for depositions, whether every scene has finished. A
 :class:`~jaxdem.frames.Recorder` given as ``frames`` takes its snapshots at
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import CapacityError, SimulationError
+from . import pairs
 from .model import Simulation
 from .neighbors import build
 from .state import Model, Params, SimState
@@ -72,17 +73,20 @@ def chunk_fn(model: Model, length: int):
 
 
 def reallocate(model: Model, params: Params, state: SimState):
-    """Grow neighbour and cell capacity to the sizes seen, rebuild the lists."""
+    """Grow neighbour, cell and pair capacity to the sizes seen, rebuild the lists."""
     c = state.contacts
     need_k = int(np.max(np.asarray(c.max_neighbors)))
     need_c = int(np.max(np.asarray(c.max_cell)))
+    need_p = int(np.max(np.asarray(c.max_pairs)))
     capacity = max(model.capacity, int(math.ceil(need_k * 1.25)) + 2)
     cell_capacity = max(model.cell_capacity, int(math.ceil(need_c * 1.25)) + 2)
     if capacity > MAX_CAPACITY:
         raise CapacityError(
             f"neighbour list needs {need_k} neighbours per grain (limit {MAX_CAPACITY}): "
             "grains are interpenetrating or the skin is far too large")
-    new_model = model.with_capacity(capacity, cell_capacity)
+    # an unset pair capacity (the whole list) follows K
+    pair_capacity = model.pair_capacity and max(model.pair_capacity, pairs.sized(need_p))
+    new_model = model.with_capacity(capacity, cell_capacity, pair_capacity)
     return new_model, rebuild_lists(new_model, params, state)
 
 
@@ -160,7 +164,8 @@ class Runner:
             # re-run the chunk from its start with larger lists: no contact is lost
             model, start = reallocate(model, self.params, start.replace(
                 contacts=start.contacts.replace(max_neighbors=out.contacts.max_neighbors,
-                                                max_cell=out.contacts.max_cell)))
+                                                max_cell=out.contacts.max_cell,
+                                                max_pairs=out.contacts.max_pairs)))
             self.reallocations += 1
         # model and state change together, only once the chunk has succeeded
         self.model, self.state = model, out

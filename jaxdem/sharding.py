@@ -178,6 +178,7 @@ def grid_model(scenes):
         models[0],
         n_slots=max(m.n_slots for m in models), capacity=max(m.capacity for m in models),
         cell_capacity=max(m.cell_capacity for m in models),
+        pair_capacity=max(m.pair_capacity for m in models),
         grid_shape=tuple(max(m.grid_shape[k] for m in models) for k in range(2)),
         cohesion=any(m.cohesion for m in models), friction=any(m.friction for m in models),
         damping=any(m.damping for m in models), gravity=any(m.gravity for m in models))

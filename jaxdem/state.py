@@ -1,6 +1,7 @@
 """Simulation state and parameters as pytrees.
 
 ``N`` is the number of grain slots (capacity), ``K`` the neighbour capacity,
+``P`` the capacity of the flat list of occupied entries (:mod:`jaxdem.pairs`),
 ``n_w`` the number of walls. Lengths in widths ``[w]``, time in seconds, mass in
 kg; forces in ``kg w / s^2``. Everything that may differ between the points of
 a sweep is an array leaf; shapes and the set of force terms are static
@@ -26,6 +27,7 @@ class Model:
     cell_capacity: int  # grains per grid cell
     grid_shape: tuple  # (nx, ny) cells
     n_walls: int
+    pair_capacity: int = 0  # P, occupied list entries (0: N K, the whole list)
     integrator: str = "verlet"  # "verlet" | "gear"
     cohesion: bool = False  # Bo_g > 0 somewhere
     cohesion_sharing: str = "pair"  # "pair" | "contact" (jaxdem.contact)
@@ -37,11 +39,12 @@ class Model:
     insert_candidates: int = 8  # random x tried per insertion
     quench: bool = False  # contact damping raised once settled (Scene.quench_damping)
 
-    def with_capacity(self, capacity=None, cell_capacity=None) -> "Model":
+    def with_capacity(self, capacity=None, cell_capacity=None, pair_capacity=None) -> "Model":
         return dataclasses.replace(
             self,
             capacity=self.capacity if capacity is None else capacity,
             cell_capacity=self.cell_capacity if cell_capacity is None else cell_capacity,
+            pair_capacity=self.pair_capacity if pair_capacity is None else pair_capacity,
         )
 
 
@@ -114,10 +117,12 @@ class Contacts:
     pair_spring: jnp.ndarray  # (N, K, 4) tangential spring xi per contact slot [w]
     pair_energy: jnp.ndarray  # (N, K) cohesive energy + switch debt, last step [kg w^2/s^2]; NaN unknown
     pair_load: jnp.ndarray  # (N, K, 4) cohesive force on i (x, y), torques on i and j, last step
+    pairs: jnp.ndarray  # (P,) int32: flat entries i * K + k in use, row-major, N K unused
     reference_ends: jnp.ndarray  # (N, 4) core endpoints at the last build [w]
     overflow: jnp.ndarray  # bool, some list or cell overflowed since the last check
     max_neighbors: jnp.ndarray  # int32, largest neighbour count seen
     max_cell: jnp.ndarray  # int32, largest cell occupancy seen
+    max_pairs: jnp.ndarray  # int32, largest count of occupied entries seen
     rebuilds: jnp.ndarray  # int32, rebuild count
 
 

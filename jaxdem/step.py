@@ -1,7 +1,8 @@
 """One time step of one scene, and the batched step with a real rebuild branch.
 
 ``step`` reads top to bottom: integrate (forces inside) -> cohesion switch
-impulses -> checks -> bookkeeping.
+impulses -> checks -> bookkeeping. Its contact pass evaluates the occupied
+entries of the neighbour list only (:mod:`jaxdem.pairs`).
 ``batched_step`` wraps it: insert grains -> rebuild lists -> step. Insertion and
 rebuilds are decided outside ``vmap`` on predicates reduced over the batch, so
 ``lax.cond`` stays a branch instead of turning into a select that runs the
@@ -15,8 +16,8 @@ import collections
 import jax
 import jax.numpy as jnp
 
-from . import deposition, errors, integrators
-from .cohesion import cohesion_impulse
+from . import deposition, errors, integrators, pairs
+from .cohesion import switch_impulse
 from .forces import system_forces
 from .neighbors import build, needs_rebuild
 from .state import Model, Params, SimState
@@ -25,14 +26,14 @@ from .state import Model, Params, SimState
 TRACES = collections.Counter()  # model -> times its step was traced (tests: once per run)
 
 
-def _checks(params: Params, state: SimState, c) -> SimState:
-    """Record the first blow-up: non-finite values, deep overlap, crossing cores."""
+def _checks(params: Params, state: SimState, f) -> SimState:
+    """Record the first blow-up: non-finite values, deep overlap, crossing cores
+    (``f``: the step's :class:`~jaxdem.forces.SystemForces`)."""
     g = state.grains
     finite = jnp.all(jnp.isfinite(g.position), axis=1) & jnp.all(jnp.isfinite(g.velocity), axis=1)
     bad_finite = g.active & ~finite
-    overlap = jnp.max(c.overlap, axis=(1, 2), initial=-jnp.inf)
-    overlap = jnp.where(g.active, overlap, -jnp.inf)
-    crossing = jnp.any(c.crossing, axis=1)
+    overlap = jnp.where(g.active, f.deepest, -jnp.inf)
+    crossing = f.crossing
     codes = jnp.array([errors.NON_FINITE, errors.DEEP_OVERLAP, errors.CROSSING], jnp.int32)
     flags = jnp.stack([bad_finite, overlap > params.overlap_limit, crossing & g.active])
     any_flag = jnp.any(flags, axis=1)
@@ -66,16 +67,22 @@ def make_step(model: Model):
         if model.quench:
             params = deposition.quenched(params, state)
 
+        entries = pairs.occupied(model, contacts)
+
         def force_fn(grains):
-            f = system_forces(model, params, grains, contacts)
+            f = system_forces(model, params, grains, contacts, entries)
             return f.force, f.torque, f
 
         grains, f = advance(force_fn, params, state.grains)
-        contacts = contacts.replace(pair_spring=f.contacts.spring)
+        contacts = contacts.replace(pair_spring=entries.put(contacts.pair_spring,
+                                                            f.contacts.spring))
         if model.cohesion:
             terms = f.contacts.cohesion
-            grains, booked = cohesion_impulse(model, params, start.grains, grains, contacts, terms)
-            contacts = contacts.replace(pair_energy=booked, pair_load=terms.load)
+            grains, booked = switch_impulse(model, params, start.grains, grains, entries,
+                                            entries.take(contacts.pair_energy),
+                                            entries.take(contacts.pair_load), terms)
+            contacts = contacts.replace(pair_energy=entries.put(contacts.pair_energy, booked),
+                                        pair_load=entries.put(contacts.pair_load, terms.load))
         state = state.replace(
             grains=grains,
             contacts=contacts,
@@ -83,7 +90,7 @@ def make_step(model: Model):
             touching=f.touching,
             force_residual=force_residual(model, params, grains, f.force),
         )
-        state = _checks(params, state, f.contacts)
+        state = _checks(params, state, f)
         state = state.replace(kinetic_energy=deposition.kinetic_energy(state))
         if model.deposition:
             state = deposition.progress(params, state)

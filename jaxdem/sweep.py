@@ -134,7 +134,8 @@ def run_sweep(sweep: Sweep, out_path: str, resume: bool = False, progress: bool 
                 "batches": [list(b) for b in layout.batches], "workers": n_workers,
                 "per_point_bytes": layout.per_point_bytes,
                 "available_bytes": layout.available_bytes, "done": [], "wall_seconds": 0.0,
-                "slot_steps": 0, "capacity": [model.capacity, model.cell_capacity]}
+                "slot_steps": 0, "capacity": [model.capacity, model.cell_capacity,
+                                          model.pair_capacity]}
         arrays = {}
         if sh.is_writer():
             _write_parts(ppath, meta, arrays)

@@ -152,7 +152,8 @@ class _BatchRun:
             meta["slot_steps"] += int(layout.sizes[k] * runner.model.n_slots
                                       * int(np.max(part["steps"])))
             if layout.batching == "grid":  # later batches start at the capacity grown to
-                meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity]
+                meta["capacity"] = [runner.model.capacity, runner.model.cell_capacity,
+                                    runner.model.pair_capacity]
                 self.model = self.model.with_capacity(*meta["capacity"])
             if sh.is_writer():
                 _write_parts(self.ppath, meta, self.arrays)

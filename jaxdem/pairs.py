@@ -1,0 +1,136 @@
+"""The occupied entries of the neighbour list, as one flat pair list for the step.
+
+The ``(N, K)`` list (:mod:`jaxdem.neighbors`) is sized by its fullest row, so
+most of its entries are empty; the step's contact pass evaluates only the
+occupied ones. At each rebuild the flat indices ``i * K + k`` of the occupied
+entries are compacted, in row-major order, into ``Contacts.pairs`` of static
+capacity ``P`` (:func:`capacity`; ``N K`` marks an unused place). An overflow
+of ``P`` sets ``Contacts.overflow`` like a full row: the runner re-allocates and
+re-runs the chunk, so no contact is ever left out.
+
+An :class:`Entries` names a set of list entries: the flat ones of the step
+(shape ``(P,)``) or the whole ``(N, K)`` list (the measurements). Per-entry
+quantities go back to the grains through the ``(N, K)`` layout (:meth:`Entries.sums`):
+an entry's share is summed over its row for the row's grain and gathered
+through the mirror table for the partner, in a fixed order whatever ``P`` is.
+The ``(N, K)`` storage (springs, cohesive energies and loads) stays the
+contact history; the step reads its entries (:meth:`Entries.take`) and writes
+them back (:meth:`Entries.put`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .state import Model
+
+GROWTH = 1.25  # capacity over the largest occupancy seen
+MARGIN = 16  # entries added to it
+
+
+def capacity(model: Model) -> int:
+    """``P``: places in the flat pair list (``N K``, the whole list, when unset)."""
+    return model.pair_capacity or model.n_slots * model.capacity
+
+
+def sized(max_pairs: int) -> int:
+    """A pair capacity for ``max_pairs`` occupied entries, with room to grow."""
+    return int(math.ceil(GROWTH * max_pairs)) + MARGIN
+
+
+def compact(model: Model, neighbors):
+    """Flat indices ``i * K + k`` of the occupied entries of ``neighbors`` (N, K), in
+    row-major order, padded with ``N K``: ``(P,) int32``."""
+    n, k = neighbors.shape
+    p = capacity(model)
+    occupied = neighbors.reshape(-1) < model.n_slots + model.n_walls
+    place = jnp.cumsum(occupied) - 1
+    place = jnp.where(occupied & (place < p), place, p)
+    pairs = jnp.full((p + 1,), n * k, jnp.int32)
+    return pairs.at[place].set(jnp.arange(n * k, dtype=jnp.int32), mode="drop")[:p]
+
+
+def gather_mirrored(mirror, mirrored):
+    """``sum`` over the entries naming each grain of ``mirrored`` (N, K, ...), (N, ...)."""
+    flat = mirrored.reshape((-1,) + mirrored.shape[2:])
+    flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
+    return jnp.sum(flat[mirror], axis=1)
+
+
+class Entries(NamedTuple):
+    """A set of list entries: flat ``(P,)`` or the whole list ``(N, K)`` (``batch``).
+
+    ``row`` is the row's grain ``i`` (``(N, 1)`` for the whole list), ``other``
+    the listed body (grain ``j > i``, wall ``N + w``, ``N + n_w`` empty),
+    ``index`` the flat entry ``i * K + k`` (``N K`` for an unused place).
+    """
+
+    row: jnp.ndarray  # batch, int32
+    other: jnp.ndarray  # batch, int32
+    index: jnp.ndarray  # batch, int32
+    mirror: jnp.ndarray  # (N, K) int32, the list's mirror table
+
+    @property
+    def dense(self) -> bool:
+        return self.index.ndim == 2
+
+    def _spread(self, values):
+        """``values`` (batch, ...) laid out as ``(N, K, ...)``, zero where not listed."""
+        if self.dense:
+            return values
+        n, k = self.mirror.shape
+        flat = jnp.zeros((n * k,) + values.shape[1:], values.dtype)
+        return flat.at[self.index].set(values, mode="drop").reshape((n, k) + values.shape[1:])
+
+    def sums(self, own, mirrored):
+        """Per-grain sums ``(N, c)`` of entry quantities ``(batch, c)``: ``own`` over the
+        entries of each grain's row, ``mirrored`` over the entries naming it."""
+        c = own.shape[-1]
+        both = self._spread(jnp.concatenate([own, mirrored], axis=-1))
+        return jnp.sum(both[..., :c], axis=1), gather_mirrored(self.mirror, both[..., c:])
+
+    def row_max(self, values, initial):
+        """Largest of ``values`` (batch) over the entries of each grain's row, (N,)."""
+        if self.dense:
+            return jnp.max(values, axis=1, initial=initial)
+        n = self.mirror.shape[0]
+        row = jnp.where(self.index < self.mirror.size, self.row, n)
+        out = jnp.full((n + 1,), initial, values.dtype)
+        return out.at[row].max(values)[:n]
+
+    def take(self, stored):
+        """The entries of an ``(N, K, ...)`` history array, (batch, ...)."""
+        if self.dense:
+            return stored
+        n, k = self.mirror.shape
+        flat = stored.reshape((n * k,) + stored.shape[2:])
+        return flat[jnp.minimum(self.index, n * k - 1)]
+
+    def put(self, stored, values):
+        """``stored`` (N, K, ...) with the entries set to ``values`` (batch, ...)."""
+        if self.dense:
+            return values
+        n, k = self.mirror.shape
+        flat = stored.reshape((n * k,) + stored.shape[2:])
+        return flat.at[self.index].set(values, mode="drop").reshape(stored.shape)
+
+
+def whole_list(model: Model, contacts) -> Entries:
+    """Every entry of the ``(N, K)`` list."""
+    n, k = contacts.neighbors.shape
+    return Entries(jnp.arange(n, dtype=jnp.int32)[:, None], contacts.neighbors,
+                   jnp.arange(n * k, dtype=jnp.int32).reshape(n, k), contacts.mirror)
+
+
+def occupied(model: Model, contacts) -> Entries:
+    """The occupied entries, from ``contacts.pairs``: shape ``(P,)``."""
+    n, k = contacts.neighbors.shape
+    index = contacts.pairs
+    safe = jnp.minimum(index, n * k - 1)
+    empty = model.n_slots + model.n_walls
+    other = jnp.where(index < n * k, contacts.neighbors.reshape(-1)[safe], empty)
+    return Entries((safe // k).astype(jnp.int32), other.astype(jnp.int32), index,
+                   contacts.mirror)
