@@ -21,7 +21,7 @@ them back (:meth:`Entries.put`).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 
@@ -65,41 +65,41 @@ class Entries(NamedTuple):
 
     ``row`` is the row's grain ``i`` (``(N, 1)`` for the whole list), ``other``
     the listed body (grain ``j > i``, wall ``N + w``, ``N + n_w`` empty),
-    ``index`` the flat entry ``i * K + k`` (``N K`` for an unused place).
+    ``index`` the flat entry ``i * K + k`` (``N K`` for an unused place). For a
+    flat set, ``slot`` (N, K) is the place of each list entry in it (``P`` where
+    not listed) and ``mirror_slot`` the same for the mirror table's entries: every
+    way back to the ``(N, K)`` layout is a gather through them.
     """
 
     row: jnp.ndarray  # batch, int32
     other: jnp.ndarray  # batch, int32
     index: jnp.ndarray  # batch, int32
     mirror: jnp.ndarray  # (N, K) int32, the list's mirror table
+    slot: Optional[jnp.ndarray] = None  # (N, K) int32, None for the whole list
+    mirror_slot: Optional[jnp.ndarray] = None  # (N, K) int32
 
     @property
     def dense(self) -> bool:
-        return self.index.ndim == 2
+        return self.slot is None
 
-    def _spread(self, values):
-        """``values`` (batch, ...) laid out as ``(N, K, ...)``, zero where not listed."""
-        if self.dense:
-            return values
-        n, k = self.mirror.shape
-        flat = jnp.zeros((n * k,) + values.shape[1:], values.dtype)
-        return flat.at[self.index].set(values, mode="drop").reshape((n, k) + values.shape[1:])
+    def _spread(self, values, fill, slot):
+        """``values`` (P, ...) at the list entries ``slot`` (N, K) names, ``fill`` elsewhere."""
+        pad = jnp.full((1,) + values.shape[1:], fill, values.dtype)
+        return jnp.concatenate([values, pad])[slot]
 
     def sums(self, own, mirrored):
         """Per-grain sums ``(N, c)`` of entry quantities ``(batch, c)``: ``own`` over the
         entries of each grain's row, ``mirrored`` over the entries naming it."""
-        c = own.shape[-1]
-        both = self._spread(jnp.concatenate([own, mirrored], axis=-1))
-        return jnp.sum(both[..., :c], axis=1), gather_mirrored(self.mirror, both[..., c:])
+        if self.dense:
+            return jnp.sum(own, axis=1), gather_mirrored(self.mirror, mirrored)
+        return (jnp.sum(self._spread(own, 0, self.slot), axis=1),
+                jnp.sum(self._spread(mirrored, 0, self.mirror_slot), axis=1))
 
     def row_max(self, values, initial):
         """Largest of ``values`` (batch) over the entries of each grain's row, (N,)."""
-        if self.dense:
-            return jnp.max(values, axis=1, initial=initial)
-        n = self.mirror.shape[0]
-        row = jnp.where(self.index < self.mirror.size, self.row, n)
-        out = jnp.full((n + 1,), initial, values.dtype)
-        return out.at[row].max(values)[:n]
+        if not self.dense:
+            values = self._spread(values, initial, self.slot)
+        return jnp.max(values, axis=1, initial=initial)
 
     def take(self, stored):
         """The entries of an ``(N, K, ...)`` history array, (batch, ...)."""
@@ -113,9 +113,8 @@ class Entries(NamedTuple):
         """``stored`` (N, K, ...) with the entries set to ``values`` (batch, ...)."""
         if self.dense:
             return values
-        n, k = self.mirror.shape
-        flat = stored.reshape((n * k,) + stored.shape[2:])
-        return flat.at[self.index].set(values, mode="drop").reshape(stored.shape)
+        listed = (self.slot < self.index.shape[0]).reshape(self.slot.shape + (1,) * (stored.ndim - 2))
+        return jnp.where(listed, self._spread(values, 0, self.slot), stored)
 
 
 def whole_list(model: Model, contacts) -> Entries:
@@ -129,8 +128,15 @@ def occupied(model: Model, contacts) -> Entries:
     """The occupied entries, from ``contacts.pairs``: shape ``(P,)``."""
     n, k = contacts.neighbors.shape
     index = contacts.pairs
+    p = index.shape[0]
     safe = jnp.minimum(index, n * k - 1)
     empty = model.n_slots + model.n_walls
     other = jnp.where(index < n * k, contacts.neighbors.reshape(-1)[safe], empty)
+    # the place of each entry, as :func:`compact` gave it
+    used = contacts.neighbors < empty
+    place = jnp.cumsum(used.reshape(-1)).reshape(n, k) - 1
+    slot = jnp.where(used & (place < p), place, p).astype(jnp.int32)
+    mirror_slot = jnp.concatenate([slot.reshape(-1), jnp.full((1,), p, jnp.int32)])[
+        contacts.mirror]
     return Entries((safe // k).astype(jnp.int32), other.astype(jnp.int32), index,
-                   contacts.mirror)
+                   contacts.mirror, slot, mirror_slot)
