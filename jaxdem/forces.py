@@ -9,6 +9,9 @@ a half list: a grain pair ``(i, j)`` sits once, in row ``i < j``, with one
 record of contact history. Its force is computed once and applied as ``+F`` on
 ``i`` and ``-F`` on ``j`` at the same contact point, so momentum and angular
 momentum are conserved to round-off whatever the contact's slots do.
+
+The step evaluates only the occupied entries, gathered into a flat batch of
+shape ``(P,)`` (:mod:`jaxdem.pairs`); the measurements take the whole list.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ class CohesionTerms(NamedTuple):
 
 
 class ContactForces(NamedTuple):
-    """Force on grain i (the row's grain) at each contact slot, shape ``(N, M, 4)``.
+    """Force on grain i (the row's grain) at each contact slot, shape ``(N, M, 4)``
+    (or ``(P, 4)`` over the step's flat entries: then ``mirror`` is the list's table).
 
     The partner feels ``-F`` at the same point. ``partner`` is the partner's grain
     index (``N`` for walls and empty entries: nothing is applied to them);
