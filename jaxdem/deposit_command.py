@@ -17,7 +17,7 @@ import time
 import types
 
 from . import outputs
-from .outputs import check_output_dir, check_output_file
+from .outputs import check_output_file
 from .scene import ConfigError
 
 

@@ -34,7 +34,6 @@ layout of its checkpoint.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal

@@ -7,7 +7,6 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
 from jaxdem import forces, geometry, neighbors
