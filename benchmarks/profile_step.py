@@ -27,7 +27,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
-from jaxdem import deposition, forces, geometry, integrators  # noqa: E402
+from jaxdem import deposition, forces, geometry, integrators, pairs  # noqa: E402
 from jaxdem.cohesion import cohesion_impulse  # noqa: E402
 from jaxdem.contact import hertz_normal_force, tangential_force  # noqa: E402
 from jaxdem.neighbors import build  # noqa: E402
@@ -110,15 +110,17 @@ def _stages(model, params, contacts):
             out = out + jnp.sum(c.cohesion.load) + jnp.sum(c.cohesion.energy + c.cohesion.nx)
         return out
 
-    def system(grains):
-        f = forces.system_forces(model, params, grains, contacts)
+    def system(grains, entries=None):
+        f = forces.system_forces(model, params, grains, contacts, entries)
         return jnp.sum(f.force) + jnp.sum(f.torque) + jnp.sum(f.touching) + jnp.sum(
             f.contacts.spring)
 
     return {"gathers": g_only, "+ geometry": geom, "+ weights": weights,
             "+ Hertz normal": normal, "+ springs, tangential": lambda g: normal(g, True),
             "list_forces (all, cohesion incl.)": list_forces,
-            "system_forces (+ mirror gathers, sums)": system}
+            "system_forces (+ mirror gathers, sums)": system,
+            "system_forces, occupied entries (the step's)":
+                lambda g: system(g, pairs.occupied(model, contacts))}
 
 
 def _scan(fn, steps):

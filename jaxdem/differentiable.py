@@ -51,7 +51,7 @@ class Rollout(NamedTuple):
 
     state: SimState  # final state
     stale: jnp.ndarray  # bool: an endpoint moved > skin/2 from its list reference at some step
-    overflow: jnp.ndarray  # bool: a scheduled rebuild overflowed the list or cell capacity
+    overflow: jnp.ndarray  # bool: a scheduled rebuild overflowed the list, pair or cell capacity
 
 
 def _steps(step_fn, params: Params, carry, length: int):
@@ -171,8 +171,9 @@ def check(result: Rollout, what: str = "rollout") -> Rollout:
                               f"{what}: differentiable rollout",
                               batch_index=b if err.size > 1 else None)
     if bool(np.any(np.asarray(result.overflow))):
-        raise CapacityError(f"{what}: a scheduled rebuild overflowed the neighbour list or a "
-                            "cell; raise Scene.neighbor_capacity")
+        raise CapacityError(f"{what}: a scheduled rebuild overflowed the neighbour list, its "
+                            "pair list or a cell; raise Scene.neighbor_capacity, or the "
+                            "model's pair_capacity (Model.with_capacity)")
     if bool(np.any(np.asarray(result.stale))):
         raise StaleNeighborListError(
             f"{what}: a core endpoint moved more than skin/2 since the neighbour list was "

@@ -10,8 +10,9 @@ combination of its endpoints, so no segment distance can then have shrunk by
 more than ``skin``.
 
 Each build also compacts the occupied entries into the flat pair list the step
-evaluates (:mod:`jaxdem.pairs`). Capacities are static (:class:`jaxdem.state.Model`).
-An overflowing list, pair list or cell sets ``Contacts.overflow``; the runner re-allocates on the host and re-runs the
+evaluates (:mod:`jaxdem.pairs`). Capacities are static
+(:class:`jaxdem.state.Model`). An overflowing list, pair list or cell sets
+``Contacts.overflow``; the runner re-allocates on the host and re-runs the
 chunk, so a contact is never silently missing. Tangential springs are carried
 across a rebuild by matching neighbour indices, never list slots.
 """

@@ -53,6 +53,16 @@ def compact(model: Model, neighbors):
     return pairs.at[place].set(jnp.arange(n * k, dtype=jnp.int32), mode="drop")[:p]
 
 
+def padded(contacts, p: int):
+    """``contacts`` with its pair list widened to ``p`` places (unused: ``N K``)."""
+    n, k = contacts.neighbors.shape[-2:]
+    extra = p - contacts.pairs.shape[-1]
+    if extra == 0:
+        return contacts
+    widths = [(0, 0)] * (contacts.pairs.ndim - 1) + [(0, extra)]
+    return contacts.replace(pairs=jnp.pad(contacts.pairs, widths, constant_values=n * k))
+
+
 def gather_mirrored(mirror, mirrored):
     """``sum`` over the entries naming each grain of ``mirrored`` (N, K, ...), (N, ...)."""
     flat = mirrored.reshape((-1,) + mirrored.shape[2:])
@@ -113,7 +123,8 @@ class Entries(NamedTuple):
         """``stored`` (N, K, ...) with the entries set to ``values`` (batch, ...)."""
         if self.dense:
             return values
-        listed = (self.slot < self.index.shape[0]).reshape(self.slot.shape + (1,) * (stored.ndim - 2))
+        listed = self.slot < self.index.shape[0]
+        listed = listed.reshape(listed.shape + (1,) * (stored.ndim - 2))
         return jnp.where(listed, self._spread(values, 0, self.slot), stored)
 
 

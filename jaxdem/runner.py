@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import CapacityError, SimulationError
 from . import pairs
+from .errors import CapacityError, SimulationError
 from .model import Simulation
 from .neighbors import build
 from .state import Model, Params, SimState
@@ -34,7 +34,15 @@ MAX_CAPACITY = 512
 
 
 def stack(sims) -> Simulation:
-    """Stack single-scene simulations (same static model) along a new batch axis."""
+    """Stack single-scene simulations (same static model) along a new batch axis.
+
+    Pair capacities may differ (each is measured from its scene): the batch takes
+    the largest.
+    """
+    p = max(pairs.capacity(s.model) for s in sims)
+    if len({s.model for s in sims}) > 1:
+        sims = [Simulation(s.model.with_capacity(pair_capacity=p), s.params, s.state.replace(
+            contacts=pairs.padded(s.state.contacts, p))) for s in sims]
     models = {s.model for s in sims}
     if len(models) != 1:
         raise ValueError("stack: scenes need one static model (capacities, physics terms)")
