@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
 from jaxdem import deposition, forces, geometry, integrators, pairs  # noqa: E402
-from jaxdem.cohesion import cohesion_impulse  # noqa: E402
+from jaxdem.cohesion import cohesion_impulse, switch_impulse  # noqa: E402
 from jaxdem.contact import hertz_normal_force, tangential_force  # noqa: E402
 from jaxdem.neighbors import build  # noqa: E402
 from jaxdem.step import _checks, force_residual, make_batched_step, make_step  # noqa: E402
@@ -161,9 +161,19 @@ def parts(runner, steps):
         terms = f_end.contacts.cohesion
 
         def impulse(g):
-            new = cohesion_impulse(model, params, grains, g, contacts, terms)
+            new, _ = cohesion_impulse(model, params, grains, g, contacts, terms)
             return new.velocity[:, 0] + new.angular_velocity
         out["cohesion impulse"] = (_scan(impulse, steps), grains)
+        entries = pairs.occupied(model, contacts)
+        flat_terms = forces.system_forces(model, params, grains, contacts,
+                                          entries).contacts.cohesion
+
+        def impulse_flat(g):
+            new, _ = switch_impulse(model, params, grains, g, entries,
+                                    entries.take(contacts.pair_energy),
+                                    entries.take(contacts.pair_load), flat_terms)
+            return new.velocity[:, 0] + new.angular_velocity
+        out["cohesion impulse, occupied entries"] = (_scan(impulse_flat, steps), grains)
 
     def rebuild(g):
         c = build(model, params, g, contacts)
