@@ -378,12 +378,32 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
         assert a_rel == pytest.approx(acc, rel=6e-2), (a_rel, acc)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known limitation of the contact model: a rod on a rod on an incline at 0.9 x the "
-    "friction angle, started with unloaded springs, slips into a sustained sliding and "
-    "chattering state (~0.3 w/s) instead of coming to rest; it rests when prepared at rest. "
-    "Not the slot-change spring loss: it persists with springs carried across slots"))
 def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
+    """A rod centred on a rod (both supports at equal lever arms, so the start is in
+    normal equilibrium), on the incline at 0.9 x the friction angle, with every
+    tangential spring unloaded: the springs load as the stack creeps and it comes to
+    rest, with the paper's damping (measured creep 7e-12 w over the forced rebuilds);
+    zeroing the springs at every rebuild makes it creep anew each time (measured 1.9e-7 w
+    over the same chunks)."""
+    sim, _, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.0)
+    pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
+    print(f"\n[measured] centred rod on rod from unloaded springs: creep {np.max(np.abs(pos - pos[0])):.2e} w")
+    assert np.max(np.abs(pos - pos[0])) < CREEP, pos - pos[0]
+    pos_c, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE,
+                                 tamper=lambda r: zero_springs(r, "pair_spring"))
+    print(f"[measured] control, springs zeroed at each rebuild: {np.max(np.abs(pos_c - pos_c[0])):.2e} w")
+    assert np.max(np.abs(pos_c - pos_c[0])) > 10 * CREEP
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a property of the contact model, not of the bookkeeping: a rod on a rod shifted 0.25 w, "
+    "started with equal overlaps at supports 1.0 w and 0.75 w from its centre (not in "
+    "equilibrium, so it is kicked into rocking), slides and chatters at ~0.3 w/s at 0.9 x the "
+    "friction angle: the rocking of nearly elastic contacts (e = 0.99) lifts a support, which "
+    "forgets its spring, so the mean friction stays below the slope's pull. The same at dt / 4, "
+    "with 10 x the tangential damping, and with a constant tangential stiffness; the centred "
+    "stack (test above) and the stack prepared at rest come to rest"))
+def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest():
     sim, dt, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.25)
     pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
     assert np.max(np.abs(pos - pos[0])) < 1e-6
