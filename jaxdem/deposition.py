@@ -147,7 +147,9 @@ def progress(params: Params, state: SimState) -> SimState:
     something (the last one has landed), the mean kinetic energy below
     ``relax_threshold`` times that reference (the paper's criterion), and no
     grain with a net force above ``relax_force`` of its weight (``RELAX_FORCE``,
-    or what float32 can resolve: :func:`jaxdem.scales.relax_force`). Settled is
+    or what float32 can resolve: :func:`jaxdem.scales.relax_force`), the net
+    force taken without the dashpots (springs, friction within its bound,
+    cohesion and weight: what holds the grain at rest). Settled is
     the same with ``quench_threshold`` for the kinetic energy and no force
     test, or ``quench_steps`` after the feed ended whatever the kinetic energy (when
     set; it includes the longest first fall, so no grain is quenched before its

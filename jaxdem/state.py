@@ -150,7 +150,7 @@ class SimState:
     step: jnp.ndarray  # int32, steps integrated
     kinetic_energy: jnp.ndarray  # mean kinetic energy per active grain [kg w^2/s^2]
     touching: jnp.ndarray  # (N,) int32, bodies in contact with each grain after the step
-    force_residual: jnp.ndarray  # largest |net force| / (m g) over active grains after the step
+    force_residual: jnp.ndarray  # largest |net force without dashpots| / (m g) over active grains
     error: jnp.ndarray  # int32 error code (jaxdem.errors), 0 = fine
     error_step: jnp.ndarray  # int32
     error_grain: jnp.ndarray  # int32

@@ -50,7 +50,11 @@ def _checks(params: Params, state: SimState, f) -> SimState:
 
 
 def force_residual(model: Model, params: Params, grains, force):
-    """Largest ``|net force| / (m g)`` over the active grains (``|F| / m`` without gravity)."""
+    """Largest ``|net force| / (m g)`` over the active grains (``|F| / m`` without gravity).
+
+    The step passes the force without the dashpots (``SystemForces.static_force``):
+    what holds a grain at rest, so that a grain held up by its damping forces while
+    it creeps is not counted as balanced."""
     g = params.gravity if model.gravity else jnp.ones_like(params.gravity)
     ratio = jnp.hypot(force[:, 0], force[:, 1]) / (grains.mass * g)
     return jnp.max(jnp.where(grains.active, ratio, 0.0), initial=0.0)
@@ -88,7 +92,7 @@ def make_step(model: Model):
             contacts=contacts,
             step=state.step + 1,
             touching=f.touching,
-            force_residual=force_residual(model, params, grains, f.force),
+            force_residual=force_residual(model, params, grains, f.static_force),
         )
         state = _checks(params, state, f)
         state = state.replace(kinetic_energy=deposition.kinetic_energy(state))

@@ -47,15 +47,19 @@ def largest_overlap(runner, b=0):
 # ------------------------------------------------------------- 1. extreme depositions
 EXTREME_DEPOSITIONS = {
     # the paper's stiffness: cohesion 1e4 m g squeezes contacts to (F_c / k)^(2/3) = 0.42 % w;
-    # strong damping so the pile relaxes within a few tenths of a second
+    # strong damping so the pile relaxes within a few tenths of a second (not too strong:
+    # with gamma_t = 3e4 grains crept, held by their dashpots, and did not become static
+    # within 0.3 s; 3e3 relaxes at step 160,534)
     "rods-d10-Bo1e4": Scene(aspect_ratio=10.0, bond_number=1e4, n_grains=6, k_n=1e3,
                             box_width_factor=2.0, insertion="surface", drop_height=6.0,
-                            feed_rate=3000.0, gamma_t=3e4, relax_threshold=1e-4,
+                            feed_rate=3000.0, gamma_t=3e3, relax_threshold=1e-4,
                             max_relax_time=0.3, chunk_steps=5000),
-    # disks (d = 1) without cohesion, softened stiffness: impact overlap 0.36 % w
+    # disks (d = 1) without cohesion, softened stiffness: impact overlap 0.36 % w; with
+    # gamma_t = 1e4 a disk crept along the wall at 0.08 w/s under 1.6 m g held by its
+    # dashpots; 1e3 relaxes at step 37,666
     "disks-d1-Bo0": Scene(aspect_ratio=1.0, bond_number=0.0, n_grains=24, k_n=10.0,
                           box_width_factor=10.0, insertion="surface", drop_height=1.5,
-                          feed_rate=3000.0, gamma_t=1e4, relax_threshold=1e-4,
+                          feed_rate=3000.0, gamma_t=1e3, relax_threshold=1e-4,
                           max_relax_time=0.3, chunk_steps=5000),
 }
 

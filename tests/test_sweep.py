@@ -2,8 +2,11 @@
 changes nothing, a killed sweep resumes to the same result, bad files are refused.
 
 The grid is sweeps/tiny.toml (4 points: d in {2, 3} x Bo_g in {0, 1e3}, 40
-grains each, two points per device and batch). One straight-through run of it
-(module fixture) is the reference for every comparison.
+grains each, two points per device and batch), with its relaxation allowance cut
+from 0.4 s to 0.02 s for the comparisons (they test the sweep's machinery, not
+relaxation; one test runs the shipped file and checks that every point relaxes).
+One straight-through run of the cut grid (module fixture) is the reference for
+every comparison.
 
 Bit-for-bit equality holds between programs with the same per-device batch:
 XLA's CPU code for a batch of one and a batch of two differ in roundoff, which a
@@ -59,9 +62,15 @@ def _subprocess_env(**extra):
     return env
 
 
+def _cut(text):
+    """tiny.toml's text with 0.02 s of relaxation allowed instead of 0.4 s."""
+    assert "max_relax_time = 0.4\n" in text
+    return text.replace("max_relax_time = 0.4\n", "max_relax_time = 0.02\n")
+
+
 @pytest.fixture(scope="module")
 def tiny():
-    return load_sweep(TINY)
+    return parse_sweep(_cut(load_sweep(TINY).text))
 
 
 @pytest.fixture(scope="module")
@@ -154,6 +163,23 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
     assert int(own[-1]["active"][0].sum()) >= 5  # the horizon spans several grains' impacts
 
 
+def test_every_point_of_the_shipped_tiny_grid_ends_relaxed(tmp_path):
+    """sweeps/tiny.toml as shipped (quench x 3, 0.4 s allowed, float64): every point
+    relaxed, and static when measured again from the result: kinetic energy below the
+    threshold and the largest net force below 1e-2 m g (measured 6.7e-3 to 9.7e-3)."""
+    sweep = load_sweep(TINY)
+    out = str(tmp_path / "shipped.h5")
+    run_sweep(sweep, out, progress=False)
+    data = io.read_result(out)
+    bound = [float(np.asarray(prepare_deposition(s).params.relax_force)) for s in sweep.scenes]
+    print(f"\n[measured] tiny.toml: relaxed {data['relaxed'].tolist()}, steps "
+          f"{data['steps'].tolist()}, net force {np.round(data['measure/force_residual'], 3).tolist()}"
+          f" m g (bounds {np.round(bound, 3).tolist()})")
+    assert data["relaxed"].all()
+    assert np.all(data["measure/force_residual"] <= np.array(bound))
+    assert np.all(data["measure/kinetic_energy_ratio"] < [s.relax_threshold for s in sweep.scenes])
+
+
 def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
     """Two host devices: one batch of four (two per device) gives the unsharded
     sweep's results (two batches of two), and each device holds half the batch."""
@@ -161,8 +187,8 @@ def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
     out = str(tmp_path / "sharded.h5")
     code = textwrap.dedent(f"""
         import json, jax
-        from jaxdem.sweep import load_sweep, run_sweep
-        r = run_sweep(load_sweep({TINY!r}), {out!r}, progress=False)
+        from jaxdem.sweep import parse_sweep, run_sweep
+        r = run_sweep(parse_sweep({tiny.text!r}), {out!r}, progress=False)
         leaf = r.state.grains.position
         print(json.dumps(dict(
             devices=len(jax.devices()), n_devices=r.n_devices, batch=r.layout.batch_size,
@@ -202,12 +228,12 @@ def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
     out = str(tmp_path / "killed.h5")
     code = textwrap.dedent(f"""
         import os, signal
-        from jaxdem.sweep import load_sweep, run_sweep
+        from jaxdem.sweep import parse_sweep, run_sweep
         def on_chunk(runner, k, count=[0]):
             count[0] += k == 1
             if count[0] == 10:
                 os.kill(os.getpid(), signal.SIGKILL)
-        sweep = load_sweep({TINY!r}).replace_options(checkpoint_seconds=0.0)
+        sweep = parse_sweep({tiny.text!r}).replace_options(checkpoint_seconds=0.0)
         run_sweep(sweep, {out!r}, progress=False, on_chunk=on_chunk)
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -1,0 +1,58 @@
+"""Does a small, strongly cohesive deposition at the paper's contact become static?
+
+The scene of the contact-laws issue's test 6: 40 rods, d = 10, Bo_g = 1e4, the
+fast preset (which keeps the paper's contact at Bo_g > 0), the quench switched on
+0.05 s after the last grain's first impact, 0.8 s allowed for relaxation,
+walls cohesive or not. Each seed is one deposition (2-9 minutes on one core);
+the table gives the step it ended at, whether it relaxed (kinetic energy, net
+force and the dashpot test of :func:`jaxdem.deposition.still`), the largest net
+force measured again from the final state, and the wall time.
+
+    python benchmarks/cohesive_relaxation.py --seeds 0 1 2 [--no-wall-cohesion]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+from jaxdem import Runner
+from jaxdem.measure import measure
+from jaxdem.model import prepare_deposition
+from jaxdem.protocol.presets import preset_scene
+from jaxdem.runner import index
+
+
+def run(seed: int, wall_cohesion: bool, quench_after: float = 0.05, limit: float = 0.8):
+    scene = preset_scene("fast", aspect_ratio=10.0, bond_number=1e4, n_grains=40,
+                         quench_after=quench_after, max_relax_time=limit,
+                         wall_cohesion=wall_cohesion, seed=seed)
+    sim = prepare_deposition(scene)
+    runner = Runner.from_simulation(sim, chunk_steps=20000)
+    t0 = time.perf_counter()
+    runner.run_deposition()
+    wall = time.perf_counter() - t0
+    state = index(runner.state, 0)
+    m = measure(runner.model, runner.params, runner.state)
+    return dict(seed=seed, steps=int(state.step), relaxed=bool(state.feed.relaxed),
+                ke=float(m["kinetic_energy_ratio"][0]), force=float(m["force_residual"][0]),
+                wall=wall)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--no-wall-cohesion", action="store_true")
+    args = ap.parse_args(argv)
+    walls = not args.no_wall_cohesion
+    print("| seed | walls cohesive | steps | relaxed | KE / peak | net force [m g] | wall [s] |")
+    print("|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        r = run(seed, walls)
+        print(f"| {r['seed']} | {walls} | {r['steps']:,} | {r['relaxed']} | {r['ke']:.1e} | "
+              f"{r['force']:.2g} | {r['wall']:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
