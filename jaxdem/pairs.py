@@ -36,23 +36,9 @@ def capacity(model: Model) -> int:
     return model.pair_capacity or model.n_slots * model.capacity
 
 
-SMALLEST = 64  # the capacity of every small scene
-STEPS_PER_OCTAVE = 8  # capacities are rounded up to 8 values per doubling (<= 12.5 % more)
-
-
 def sized(max_pairs: int) -> int:
-    """A pair capacity for ``max_pairs`` occupied entries, with room to grow.
-
-    ``GROWTH x max_pairs + MARGIN`` rounded up to one of ``STEPS_PER_OCTAVE`` values
-    per doubling, and at least ``SMALLEST``: every capacity is its own compiled
-    program, so scenes of similar occupancy (the many small scenes of a test file)
-    share one instead of compiling each.
-    """
-    want = int(math.ceil(GROWTH * max_pairs)) + MARGIN
-    if want <= SMALLEST:
-        return SMALLEST
-    step = 2 ** max(int(math.floor(math.log2(want))) - int(math.log2(STEPS_PER_OCTAVE)), 0)
-    return int(math.ceil(want / step)) * step
+    """A pair capacity for ``max_pairs`` occupied entries, with room to grow."""
+    return int(math.ceil(GROWTH * max_pairs)) + MARGIN
 
 
 def compact(model: Model, neighbors):
