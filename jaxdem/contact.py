@@ -68,6 +68,30 @@ def tangential_force(spring, tangential_velocity, overlap, normal_force, m_eff,
     return jnp.where(touching, force, 0.0), jnp.where(touching, xi, 0.0)
 
 
+def resting_force(overlap, spring, k_n, k_t, mu):
+    """Normal and tangential force of a contact point without its dashpots.
+
+    What the contact would push with at rest: the Hertz spring ``k_n delta^1.5``
+    and the tangential spring ``-k_t sqrt(delta) xi`` within its Coulomb bound
+    ``mu`` times that (``mu = 0``: no friction). Summed with cohesion and weight
+    this is the force test of relaxation: with the dashpots counted, a grain
+    creeping through a heavily damped (quenched) contact is held by its damping
+    forces and looks balanced.
+
+    Args:
+        overlap: ``delta`` [w]; spring: ``xi`` [w] (after the step's update).
+        k_n, k_t: normal and tangential stiffness; mu: friction coefficient.
+    Returns:
+        ``(normal, tangential)``, both 0 where the contact does not touch.
+    """
+    d = jnp.maximum(overlap, 0.0)
+    root = _safe_sqrt(d)  # no infinite derivative at d = 0 in a gradient
+    normal = jnp.where(overlap > 0, k_n * d * root, 0.0)
+    cap = mu * normal
+    tangential = jnp.clip(-k_t * root * spring, -cap, cap)
+    return normal, jnp.where(overlap > 0, tangential, 0.0)
+
+
 RAMP_FRACTION = 0.2  # the attraction falls linearly to zero over the last 20 % of d_c
 SOFTMIN_FRACTION = 0.25  # softness of the pair gap, in units of d_c
 

@@ -20,8 +20,8 @@ from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 
-from .contact import (_safe_sqrt, cohesion_fraction, cohesion_potential, hertz_normal_force,
-                      pair_gap, tangential_force)
+from .contact import (cohesion_fraction, cohesion_potential, hertz_normal_force, pair_gap,
+                      resting_force, tangential_force)
 from .geometry import N_SLOTS, Body, pair_weights, segments_cross, slot_geometry
 from .neighbors import all_bodies
 from .pairs import Entries, gather_mirrored, whole_list  # noqa: F401 (gather_mirrored: re-export)
@@ -62,7 +62,7 @@ class ContactForces(NamedTuple):
     partner: jnp.ndarray  # (N, M) int32 grain index of the partner, N for walls / empty
     mirror: jnp.ndarray  # (N, M) int32 flat entries naming the grain, N M where empty
     cohesion: Optional[CohesionTerms] = None  # None when the model has no cohesion
-    static_fx: Optional[jnp.ndarray] = None  # force on i without the dashpots (see _static)
+    static_fx: Optional[jnp.ndarray] = None  # force on i without the dashpots (contact.resting_force)
     static_fy: Optional[jnp.ndarray] = None
 
 
@@ -73,7 +73,7 @@ class SystemForces(NamedTuple):
     contacts: ContactForces  # per evaluated entry and slot: (N, K, 4) or (P, 4)
     deepest: jnp.ndarray  # (N,) largest overlap over the grain's row [w], -inf if none
     crossing: jnp.ndarray  # (N,) bool: some entry of the grain's row has crossing cores
-    static_force: jnp.ndarray  # (N, 2) the force without the dashpots, gravity incl. (see _static)
+    static_force: jnp.ndarray  # (N, 2) the force without the dashpots, gravity incl.
 
 
 def _inherit_springs(spring, touching, g, lobe_length):
@@ -184,31 +184,14 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
                               pick(g.py))
     fx = f_n * g.nx - f_t * g.ny
     fy = f_n * g.ny + f_t * g.nx
-    s_n, s_t = _static(model, params, overlap, spring)
+    # what the slot pushes with at rest (the relaxation's force test, SystemForces.static_force)
+    s_n, s_t = resting_force(overlap, spring, params.k_n, params.k_t,
+                             params.mu if model.friction else 0.0)
     s_n = s_n * weights - (pull if model.cohesion else 0.0)
     s_t = s_t * weights
     crossing = segments_cross(bi, bj) & valid
     return ContactForces(fx, fy, g.px, g.py, touching, overlap, spring, crossing, partner,
                          mirror, terms, s_n * g.nx - s_t * g.ny, s_n * g.ny + s_t * g.nx)
-
-
-def _static(model: Model, params: Params, overlap, spring):
-    """Normal and tangential force of each slot without its dashpots (unweighted).
-
-    What the contact would push with at rest: the Hertz spring, and the tangential
-    spring ``-k_t sqrt(delta) xi`` within its Coulomb bound ``mu`` times that. The
-    net force on a grain from these (plus cohesion and gravity) is the force test
-    of relaxation: with the dashpots included a grain creeping through a heavily
-    damped (quenched) contact is held by its damping forces and looks balanced.
-    """
-    d = jnp.maximum(overlap, 0.0)
-    root = _safe_sqrt(d)  # no infinite derivative at d = 0 in a gradient
-    s_n = jnp.where(overlap > 0, params.k_n * d * root, 0.0)
-    if not model.friction:
-        return s_n, jnp.zeros_like(s_n)
-    cap = params.mu * s_n
-    s_t = jnp.clip(-params.k_t * root * spring, -cap, cap)
-    return s_n, jnp.where(overlap > 0, s_t, 0.0)
 
 
 def _body_arrays(model: Model, params: Params, grains: Grains):
