@@ -2,6 +2,10 @@
 
 __version__ = "0.1.0"
 
+from . import xla_options
+
+xla_options.apply()  # before anything starts a backend
+
 from . import checkpoint
 from .errors import CapacityError, SimulationError
 from .io import read_result, read_scene, write_result, write_run

@@ -17,6 +17,7 @@ in ``aux``). Inactive slots have zero force and stay where they are.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from .state import Grains
 
@@ -60,7 +61,8 @@ def verlet(force_fn, params, grains: Grains):
 def gear_init(grains: Grains) -> Grains:
     """Zero higher derivatives (a fresh start of the predictor-corrector)."""
     n = grains.angle.shape[0]
-    return grains.replace(higher=jnp.zeros((n, 3, 3), grains.position.dtype))
+    # made on the host (a set-up step: jnp.zeros would compile a program per shape)
+    return grains.replace(higher=jnp.asarray(np.zeros((n, 3, 3), grains.position.dtype)))
 
 
 def gear_start(force_fn, dt, grains: Grains) -> Grains:

@@ -23,7 +23,7 @@ from . import integrators, pairs
 from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
-from .neighbors import build, empty_contacts
+from .neighbors import build, empty_contacts, resized
 from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
                      dynamic_overlap, feed_rate, first_fall_time, float32_spacing,
                      grain_constants, relax_force, release_height, resting_overlap, time_step,
@@ -121,13 +121,19 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
     )
 
 
+def _full(shape, value, dtype):
+    """A constant array made on the host (``jnp.full`` would compile one program per
+    shape: a setup of many small scenes paid seconds for them)."""
+    return jnp.asarray(np.full(shape, value, dtype))
+
+
 def _empty_grains(n: int, dtype, gear: bool) -> Grains:
-    z = jnp.zeros
+    z = lambda shape, dtype: _full(shape, 0, dtype)  # noqa: E731
     grains = Grains(
-        position=jnp.full((n, 2), PARK, dtype), angle=z((n,), dtype), velocity=z((n, 2), dtype),
+        position=_full((n, 2), PARK, dtype), angle=z((n,), dtype), velocity=z((n, 2), dtype),
         angular_velocity=z((n,), dtype), acceleration=z((n, 2), dtype),
         angular_acceleration=z((n,), dtype), half_length=z((n,), dtype), radius=z((n,), dtype),
-        mass=jnp.ones((n,), dtype), inertia=jnp.ones((n,), dtype), active=z((n,), bool),
+        mass=_full((n,), 1, dtype), inertia=_full((n,), 1, dtype), active=z((n,), bool),
     )
     return integrators.gear_init(grains) if gear else grains
 
@@ -138,7 +144,7 @@ def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
     return SimState(
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
         step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),
-        touching=jnp.zeros((model.n_slots,), jnp.int32),
+        touching=_full((model.n_slots,), 0, jnp.int32),
         force_residual=jnp.asarray(jnp.inf, dtype),
         error=jnp.array(0, jnp.int32), error_step=jnp.array(-1, jnp.int32),
         error_grain=jnp.array(-1, jnp.int32), error_value=jnp.asarray(0.0, dtype),
@@ -238,8 +244,9 @@ def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
         quench=any(m.quench for m in models),
     )
     sims = [_deposition_state(sc, model, p) for sc, (_, p) in zip(scenes, parts)]
-    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.params for s in sims])
-    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.state for s in sims])
+    from .runner import host_stack
+    params = jax.tree_util.tree_map(host_stack, *[s.params for s in sims])
+    state = jax.tree_util.tree_map(host_stack, *[s.state for s in sims])
     return Simulation(model, params, state)
 
 
@@ -283,9 +290,9 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     grains = Grains(
         position=f(position), angle=f(angle), velocity=f(v), angular_velocity=f(om),
-        acceleration=jnp.zeros((n, 2), dtype), angular_acceleration=jnp.zeros((n,), dtype),
+        acceleration=_full((n, 2), 0, dtype), angular_acceleration=_full((n,), 0, dtype),
         half_length=f(a), radius=f(r), mass=f(mass), inertia=f(inertia),
-        active=jnp.ones((n,), bool))
+        active=_full((n,), True, bool))
     if scene.integrator == "gear":
         grains = integrators.gear_init(grains)
     state = _initial_state(model, grains, scene.seed, dtype)
@@ -296,9 +303,15 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     pair_capacity = pairs.sized(int(contacts.max_pairs))
     if (capacity, pair_capacity) != (model.capacity, model.pair_capacity):
         # size the lists from the measured occupancy plus a margin (they grow on overflow)
-        model = model.with_capacity(capacity=capacity, pair_capacity=pair_capacity)
-        state = _initial_state(model, grains, scene.seed, dtype)
-        contacts = _build_jit(model, params, grains, state.contacts)
+        sized_model = model.with_capacity(capacity=capacity, pair_capacity=pair_capacity)
+        state = _initial_state(sized_model, grains, scene.seed, dtype)
+        if capacity <= model.capacity:
+            # the measured list cut to size on the host: what a build at this size
+            # gives, without compiling one
+            contacts = resized(model, contacts, sized_model)
+        else:
+            contacts = _build_jit(sized_model, params, grains, state.contacts)
+        model = sized_model
     state = state.replace(contacts=contacts)
     if bool(contacts.overflow):
         # an explicit capacity too small: the runner grows the list at its first chunk,

@@ -19,6 +19,7 @@ across a rebuild by matching neighbour indices, never list slots.
 
 from __future__ import annotations
 
+import numpy as np
 import jax.numpy as jnp
 
 from . import pairs
@@ -61,14 +62,16 @@ def sentinel(model: Model) -> int:
 
 def empty_contacts(model: Model, dtype) -> Contacts:
     n, k = model.n_slots, model.capacity
+    # made on the host: jnp.full compiles a program per shape
+    full = lambda shape, value, dtype: jnp.asarray(np.full(shape, value, dtype))  # noqa: E731
     return Contacts(
-        neighbors=jnp.full((n, k), sentinel(model), jnp.int32),
-        mirror=jnp.full((n, k), n * k, jnp.int32),
-        pair_spring=jnp.zeros((n, k, N_SLOTS), dtype),
-        pair_energy=jnp.full((n, k), jnp.nan, dtype),
-        pair_load=jnp.zeros((n, k, 4), dtype),
-        pairs=jnp.full((pairs.capacity(model),), n * k, jnp.int32),
-        reference_ends=jnp.full((n, 4), _FAR, dtype),
+        neighbors=full((n, k), sentinel(model), np.int32),
+        mirror=full((n, k), n * k, np.int32),
+        pair_spring=full((n, k, N_SLOTS), 0, dtype),
+        pair_energy=full((n, k), np.nan, dtype),
+        pair_load=full((n, k, 4), 0, dtype),
+        pairs=full((pairs.capacity(model),), n * k, np.int32),
+        reference_ends=full((n, 4), _FAR, dtype),
         overflow=jnp.array(False),
         max_neighbors=jnp.array(0, jnp.int32),
         max_cell=jnp.array(0, jnp.int32),
@@ -192,6 +195,45 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
         max_cell=jnp.maximum(old.max_cell, max_cell.astype(jnp.int32)),
         max_pairs=jnp.maximum(old.max_pairs, total.astype(jnp.int32)),
         rebuilds=old.rebuilds + 1,
+    )
+
+
+def resized(model: Model, built: Contacts, new: Model) -> Contacts:
+    """The list ``build`` gives at ``new``'s capacities, from one ``built`` at ``model``'s
+    (host side, no compilation): the same arrays, bit for bit.
+
+    Only for a first build (no history yet) and for a list width ``K`` that still holds
+    every row and partner (``new.capacity >= max_neighbors``, or ``K`` unchanged).
+    Rows and the pair list are filled from their first place in row-major order, and
+    a flat entry ``i K + k`` keeps its rank when ``K`` changes, so the smaller list is
+    the larger one cut and its flat indices re-counted.
+    """
+    n, k_old, k_new = model.n_slots, model.capacity, new.capacity
+    if k_new != k_old and k_new < int(built.max_neighbors):
+        raise ValueError("resized: the new list width drops neighbours")
+    if k_new > k_old or new.cell_capacity != model.cell_capacity:
+        raise ValueError("resized: only a narrower or equal list width, the same cells")
+
+    def reindexed(flat):
+        flat = np.asarray(flat)
+        i, k = np.divmod(flat, k_old)
+        return np.where(flat >= n * k_old, n * k_new, i * k_new + k).astype(np.int32)
+
+    p_new = pairs.capacity(new)
+    flat = reindexed(built.pairs)
+    listed = np.full((p_new,), n * k_new, np.int32)
+    keep = min(p_new, flat.shape[0])
+    listed[:keep] = flat[:keep]
+    overflow = (int(built.max_neighbors) > k_new or int(built.max_cell) > new.cell_capacity
+                or int(built.max_pairs) > p_new)
+    return built.replace(
+        neighbors=jnp.asarray(np.asarray(built.neighbors)[:, :k_new]),
+        mirror=jnp.asarray(reindexed(np.asarray(built.mirror)[:, :k_new])),
+        pair_spring=built.pair_spring[:, :k_new],
+        pair_energy=built.pair_energy[:, :k_new],
+        pair_load=built.pair_load[:, :k_new],
+        pairs=jnp.asarray(listed),
+        overflow=jnp.array(overflow),
     )
 
 

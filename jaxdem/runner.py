@@ -46,9 +46,15 @@ def stack(sims) -> Simulation:
     models = {s.model for s in sims}
     if len(models) != 1:
         raise ValueError("stack: scenes need one static model (capacities, physics terms)")
-    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.params for s in sims])
-    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[s.state for s in sims])
+    params = jax.tree_util.tree_map(host_stack, *[s.params for s in sims])
+    state = jax.tree_util.tree_map(host_stack, *[s.state for s in sims])
     return Simulation(sims[0].model, params, state)
+
+
+def host_stack(*arrays):
+    """``jnp.stack`` done on the host: setting up a batch compiles nothing (a
+    ``jnp.stack`` compiles a program per shape and count)."""
+    return jnp.asarray(np.stack([np.asarray(a) for a in arrays]))
 
 
 def batched(sim: Simulation) -> Simulation:
@@ -64,20 +70,22 @@ _CHUNKS: dict = {}
 _COMPILED: dict = {}
 
 
-def chunk_fn(model: Model, length: int):
-    """Jitted ``(params, state) -> state`` advancing ``length`` batched steps."""
-    key = (model, length)
-    if key not in _CHUNKS:
+def chunk_fn(model: Model):
+    """Jitted ``(params, state, n_steps) -> state`` advancing ``n_steps`` batched steps.
+
+    The step count is an argument (an int32 scalar), not a constant of the program,
+    so chunks of every length run one compiled program per model and shapes."""
+    if model not in _CHUNKS:
         step = make_batched_step(model)
 
-        def chunk(params, state):
-            def body(s, _):
-                return step(params, s), None
+        def chunk(params, state, n_steps):
+            return jax.lax.fori_loop(0, n_steps, lambda _, s: step(params, s), state)
 
-            return jax.lax.scan(body, state, None, length=length)[0]
+        _CHUNKS[model] = jax.jit(chunk)
+    return _CHUNKS[model]
 
-        _CHUNKS[key] = jax.jit(chunk)
-    return _CHUNKS[key]
+
+STEPS = jax.ShapeDtypeStruct((), jnp.int32)  # the chunk's step-count argument
 
 
 def reallocate(model: Model, params: Params, state: SimState):
@@ -144,27 +152,27 @@ class Runner:
     def steps(self) -> np.ndarray:
         return np.asarray(self.state.step)
 
-    def _compiled(self, model: Model, length: int, state: SimState):
+    def _compiled(self, model: Model, state: SimState):
         """The chunk executable for these shapes; compile time is counted apart."""
         args = (self.params, state)
         leaves = jax.tree_util.tree_leaves(args)
         # a program is compiled for its arguments' devices: sweep workers run
         # the same model on several
         placement = str(getattr(leaves[0], "sharding", "")) if leaves else ""
-        key = (model, length, jax.tree_util.tree_structure(args),
+        key = (model, jax.tree_util.tree_structure(args),
                tuple((x.shape, str(x.dtype)) for x in leaves), placement)
         if key not in _COMPILED:
             t0 = time.perf_counter()
-            _COMPILED[key] = chunk_fn(model, length).lower(self.params, state).compile()
+            _COMPILED[key] = chunk_fn(model).lower(self.params, state, STEPS).compile()
             self.compile_seconds += time.perf_counter() - t0
         return _COMPILED[key]
 
     def _chunk(self, length: int):
         model, start = self.model, self.state
         while True:
-            fn = self._compiled(model, length, start)
+            fn = self._compiled(model, start)
             t0 = time.perf_counter()
-            out = fn(self.params, start)
+            out = fn(self.params, start, np.int32(length))
             overflow = bool(np.any(np.asarray(out.contacts.overflow)))
             self.wall_seconds += time.perf_counter() - t0
             if not overflow:

@@ -147,6 +147,34 @@ def test_neighbour_list_equals_brute_force_on_random_packings():
 STEPS = 50
 
 
+_build = jax.jit(neighbors.build, static_argnums=0)
+
+
+def test_first_list_cut_to_size_equals_a_build_at_that_size():
+    """prepare_configuration measures the list with one build and cuts it to the
+    measured size on the host (no second compilation): every array of it equals a
+    build at that size, bit for bit, and a cut that would drop neighbours is refused."""
+    from jaxdem.model import _initial_state, default_capacity
+    for seed in (0, 1):
+        sim = make(seed=seed)
+        m, g = sim.model, sim.state.grains
+        assert m.capacity < default_capacity(SCENE)  # the list was cut, not built again
+        fresh = _build(m, sim.params, g, _initial_state(m, g, 0, g.position.dtype).contacts)
+        for name in fresh.__dataclass_fields__:
+            a, b = np.asarray(getattr(fresh, name)), np.asarray(getattr(sim.state.contacts, name))
+            assert a.shape == b.shape and np.array_equal(a, b, equal_nan=True), name
+        wide = m.with_capacity(capacity=m.capacity + 5)
+        built = _build(wide, sim.params, g, _initial_state(wide, g, 0, g.position.dtype).contacts)
+        assert neighbors.resized(wide, built, m).pairs.shape == fresh.pairs.shape
+        too_narrow = m.with_capacity(capacity=int(fresh.max_neighbors) - 1)
+        try:
+            neighbors.resized(wide, built, too_narrow)
+        except ValueError as err:
+            assert "drops neighbours" in str(err)
+        else:
+            raise AssertionError("a cut below the fullest row was accepted")
+
+
 def test_overflow_is_detected_reallocated_and_rerun():
     """A list of capacity 2 overflows at a rebuild; the runner grows it, re-runs the
     chunk from its start, and ends exactly where a run with a large list ends."""

@@ -323,6 +323,9 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
     code = textwrap.dedent(f"""
         import json, os, signal, threading, jax
         from jaxdem.sweep import load_sweep, run_sweep
+        # Ctrl-C as at a terminal, even when the suite was started with SIGINT ignored
+        # (a background job): the child would inherit that and never be interrupted
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sweep = load_sweep({str(toml)!r}).replace_options(checkpoint_seconds=1e9)
         # one model, compiled for device 0, then run on device 1: compiled again there
         from jaxdem.model import prepare_deposition

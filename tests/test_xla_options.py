@@ -1,0 +1,48 @@
+"""jaxdem's default XLA option for CPU (jaxdem.xla_options): set only where it is safe."""
+
+import os
+import subprocess
+import sys
+
+from jaxdem import xla_options
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _apply(monkeypatch, flags=None, version=(0, 10), started=False, opt_out=None):
+    for name, value in (("XLA_FLAGS", flags), ("JAXDEM_XLA_DEFAULTS", opt_out)):
+        if value is None:
+            monkeypatch.delenv(name, raising=False)
+        else:
+            monkeypatch.setenv(name, value)
+    monkeypatch.setattr(xla_options, "_jaxlib_version", lambda: version)
+    monkeypatch.setattr(xla_options, "_backend_started", lambda: started)
+    return xla_options.apply(), os.environ.get("XLA_FLAGS")
+
+
+def test_option_added_only_where_safe_and_wanted(monkeypatch):
+    assert _apply(monkeypatch) == (True, xla_options.FLAG)
+    # other flags are kept
+    assert _apply(monkeypatch, flags="--xla_force_host_platform_device_count=2") == (
+        True, "--xla_force_host_platform_device_count=2 " + xla_options.FLAG)
+    # the user's own choice of the option wins
+    own = "--xla_cpu_use_fusion_emitters=true"
+    assert _apply(monkeypatch, flags=own) == (False, own)
+    # opted out, a backend already started, or a jaxlib it was not measured on: untouched
+    assert _apply(monkeypatch, opt_out="0") == (False, None)
+    assert _apply(monkeypatch, started=True) == (False, None)
+    assert _apply(monkeypatch, version=(0, 11)) == (False, None)
+    assert _apply(monkeypatch, version=(0, 4)) == (False, None)
+
+
+def test_a_fresh_process_gets_the_option_and_xla_accepts_it():
+    code = ("import os, jaxdem, jax.numpy as jnp, jaxlib; "
+            "print(os.environ.get('XLA_FLAGS'), jaxlib.__version__, float(jnp.ones(3).sum()))")
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXDEM_XLA_DEFAULTS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env=dict(env, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT))
+    assert out.returncode == 0, out.stderr[-2000:]
+    flags, version, total = out.stdout.split()
+    lo, hi = xla_options.MEASURED_ON
+    measured = lo <= tuple(int(p) for p in version.split(".")[:2]) < hi
+    assert (flags == xla_options.FLAG) == measured and float(total) == 3.0
