@@ -53,8 +53,17 @@ def stack(sims) -> Simulation:
 
 def host_stack(*arrays):
     """``jnp.stack`` done on the host: setting up a batch compiles nothing (a
-    ``jnp.stack`` compiles a program per shape and count)."""
-    return jnp.asarray(np.stack([np.asarray(a) for a in arrays]))
+    ``jnp.stack`` compiles a program per shape and count). The result lives where
+    the inputs do: on their one device if they are committed to it, else uncommitted;
+    inputs spread over several devices are stacked by ``jnp.stack``."""
+    first = arrays[0]
+    devices = getattr(getattr(first, "sharding", None), "device_set", ())
+    if len(devices) > 1:
+        return jnp.stack(arrays)
+    stacked = np.stack([np.asarray(a) for a in arrays])
+    if getattr(first, "committed", False):
+        return jax.device_put(stacked, next(iter(devices)))
+    return jnp.asarray(stacked)
 
 
 def batched(sim: Simulation) -> Simulation:
@@ -85,7 +94,27 @@ def chunk_fn(model: Model):
     return _CHUNKS[model]
 
 
-STEPS = jax.ShapeDtypeStruct((), jnp.int32)  # the chunk's step-count argument
+def _replicated_like(x):
+    """The sharding that puts a scalar on every device ``x`` lives on (None: default)."""
+    sharding = getattr(x, "sharding", None)
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        return jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+    if sharding is not None and len(sharding.device_set) == 1:
+        return jax.sharding.SingleDeviceSharding(next(iter(sharding.device_set)))
+    return None
+
+
+def steps_spec(state):
+    """The chunk's step-count argument (int32 scalar) for lowering, placed with ``state``."""
+    placed = _replicated_like(jax.tree_util.tree_leaves(state)[0])
+    return jax.ShapeDtypeStruct((), jnp.int32, sharding=placed)
+
+
+def steps_arg(state, n_steps: int):
+    """The chunk's step-count argument, placed with ``state``."""
+    placed = _replicated_like(jax.tree_util.tree_leaves(state)[0])
+    value = np.int32(n_steps)
+    return value if placed is None else jax.device_put(value, placed)
 
 
 def reallocate(model: Model, params: Params, state: SimState):
@@ -163,7 +192,7 @@ class Runner:
                tuple((x.shape, str(x.dtype)) for x in leaves), placement)
         if key not in _COMPILED:
             t0 = time.perf_counter()
-            _COMPILED[key] = chunk_fn(model).lower(self.params, state, STEPS).compile()
+            _COMPILED[key] = chunk_fn(model).lower(self.params, state, steps_spec(state)).compile()
             self.compile_seconds += time.perf_counter() - t0
         return _COMPILED[key]
 
@@ -172,7 +201,7 @@ class Runner:
         while True:
             fn = self._compiled(model, start)
             t0 = time.perf_counter()
-            out = fn(self.params, start, np.int32(length))
+            out = fn(self.params, start, steps_arg(start, length))
             overflow = bool(np.any(np.asarray(out.contacts.overflow)))
             self.wall_seconds += time.perf_counter() - t0
             if not overflow:

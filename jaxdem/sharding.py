@@ -327,7 +327,7 @@ def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
     the points each device holds; when that batch fits, the compiled program
     is the one the run uses (jit cache).
     """
-    from .runner import STEPS, chunk_fn
+    from .runner import chunk_fn, steps_spec
 
     batching = resolve_batching(batching)
     devices = n_devices(sharding)
@@ -339,7 +339,7 @@ def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
     full = padded_size(len(largest), devices)
     group_model = model if batching == "grid" else grid_model([scenes[i] for i in largest])
     sim = placed_batch(scenes, largest, full, group_model, sharding)
-    compiled = chunk_fn(group_model).lower(sim.params, sim.state, STEPS).compile()
+    compiled = chunk_fn(group_model).lower(sim.params, sim.state, steps_spec(sim.state)).compile()
     total = compiled_bytes(compiled)
     per_device = full // devices
     per_point = (total / per_device) if total else 3.0 * tree_bytes((sim.params, sim.state)) / full

@@ -45,9 +45,12 @@ def check_packing(runner, scene):
 def test_d3_non_cohesive_relaxes_and_is_reproducible():
     # 100 rods (300 took 97 s on two cores once relaxed meant static). Less damping than
     # FAST: with gamma_t = 1e3 rods creep, held by their dashpots, and were not static
-    # after 1 s (net force without dashpots 0.84 m g); with 300 1/s relaxed at step 52,410
+    # after 1 s (net force without dashpots 0.84 m g); with 300 1/s static at step
+    # 65,193 (58,035 with XLA's other CPU code generator). float64: in float32 this
+    # pile at rest keeps 0.2-0.7 m g of net force from round-off, above the 0.22 m g
+    # floor its float32 force test allows, so whether it "relaxes" was a coin toss
     scene = jd.Scene(aspect_ratio=3.0, bond_number=0.0, n_grains=100, seed=7,
-                     **{**FAST, "gamma_t": 300.0})
+                     **{**FAST, "gamma_t": 300.0, "dtype": "float64"})
     first = deposit(scene)
     assert bool(first.state.feed.relaxed[0]), "100 rods at d=3 did not relax"
     check_packing(first, scene)
