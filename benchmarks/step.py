@@ -14,6 +14,11 @@ subprocess so peak memory is its own.
 
     python benchmarks/step.py                 # N in {1000, 6000}, d in {2, 10}
     python benchmarks/step.py --n 1000 --d 2 --steps 400
+    python benchmarks/step.py --n 1000 --d 2 --dtype float32 float64 --cores 1 2
+
+``--dtype`` and ``--cores`` add rows: each configuration runs once per dtype and
+per core count (the subprocess is pinned to the first ``cores`` CPUs before JAX
+starts), one right after the other, so the ratios compare runs of one command.
 """
 
 from __future__ import annotations
@@ -29,7 +34,10 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def run_one(n: int, d: float, steps: int, repeats: int) -> dict:
+def run_one(n: int, d: float, steps: int, repeats: int, dtype: str = "float32",
+            cores: int = 0) -> dict:
+    if cores:
+        os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[:cores]))
     sys.path.insert(0, HERE)
     import jax
     import jax.numpy as jnp
@@ -40,7 +48,7 @@ def run_one(n: int, d: float, steps: int, repeats: int) -> dict:
     from packings import brick_packing
 
     pos, angle, width = brick_packing(n, d)
-    scene = jd.Scene(aspect_ratio=d, n_grains=n, dtype="float32")
+    scene = jd.Scene(aspect_ratio=d, n_grains=n, dtype=dtype)
     top = float(pos[:, 1].max()) + d + 5.0
     walls = box_walls(scene, top)
     sim = jd.prepare_configuration(scene, pos, angle, walls=walls, extent=max(top, width) + 2)
@@ -78,7 +86,7 @@ def run_one(n: int, d: float, steps: int, repeats: int) -> dict:
 
     rebuilds = int(jnp.asarray(runner.state.contacts.rebuilds)[0])
     return {
-        "n": n, "d": d, "steps": steps,
+        "n": n, "d": d, "steps": steps, "dtype": dtype, "cores": len(os.sched_getaffinity(0)),
         "full_rate": n * steps / best_full, "bare_rate": n * steps / best_bare,
         "ratio": best_bare / best_full, "compile_s": compile_s,
         "capacity": model.capacity, "max_neighbors": int(state.contacts.max_neighbors),
@@ -93,27 +101,36 @@ def main(argv=None):
     ap.add_argument("--d", type=float, nargs="*", default=[2.0, 10.0])
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--dtype", nargs="*", default=["float32"], choices=("float32", "float64"))
+    ap.add_argument("--cores", type=int, nargs="*", default=[0],
+                    help="pin each run to this many CPUs (0: all)")
     ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
-        print(json.dumps(run_one(args.n[0], args.d[0], args.steps, args.repeats)))
+        print(json.dumps(run_one(args.n[0], args.d[0], args.steps, args.repeats, args.dtype[0],
+                                 args.cores[0])))
         return
     rows = []
     for n in args.n:
         for d in args.d:
-            out = subprocess.run(
-                [sys.executable, __file__, "--one", "--n", str(n), "--d", str(d),
-                 "--steps", str(args.steps), "--repeats", str(args.repeats)],
-                capture_output=True, text=True, check=True)
-            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-            r = rows[-1]
-            print(f"done N={n} d={d}: full {r['full_rate']:.3g}/s", file=sys.stderr)
-    print("| N | d | full step (rod-steps/s) | bare force pass (rod-steps/s) | full / bare | "
-          "compile (s) | K | peak RSS (MB) |")
-    print("|---|---|---|---|---|---|---|---|")
+            for dtype in args.dtype:
+                for cores in args.cores:
+                    out = subprocess.run(
+                        [sys.executable, __file__, "--one", "--n", str(n), "--d", str(d),
+                         "--steps", str(args.steps), "--repeats", str(args.repeats),
+                         "--dtype", dtype, "--cores", str(cores)],
+                        capture_output=True, text=True, check=True)
+                    rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+                    r = rows[-1]
+                    print(f"done N={n} d={d} {dtype} cores={r['cores']}: full "
+                          f"{r['full_rate']:.3g}/s", file=sys.stderr)
+    print("| N | d | dtype | cores | full step (rod-steps/s) | bare force pass (rod-steps/s) | "
+          "full / bare | compile (s) | K | peak RSS (MB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n']} | {r['d']:g} | {r['full_rate']:,.0f} | {r['bare_rate']:,.0f} | "
-              f"{r['ratio']:.2f} | {r['compile_s']:.1f} | {r['capacity']} | {r['peak_mb']:.0f} |")
+        print(f"| {r['n']} | {r['d']:g} | {r['dtype']} | {r['cores']} | {r['full_rate']:,.0f} | "
+              f"{r['bare_rate']:,.0f} | {r['ratio']:.2f} | {r['compile_s']:.1f} | {r['capacity']} | "
+              f"{r['peak_mb']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -213,6 +213,8 @@ def resized(model: Model, built: Contacts, new: Model) -> Contacts:
         raise ValueError("resized: the new list width drops neighbours")
     if k_new > k_old or new.cell_capacity != model.cell_capacity:
         raise ValueError("resized: only a narrower or equal list width, the same cells")
+    if int(built.max_pairs) > built.pairs.shape[-1]:
+        raise ValueError("resized: the built pair list itself overflowed")
 
     def reindexed(flat):
         flat = np.asarray(flat)

@@ -2,9 +2,10 @@
 
 XLA's CPU backend compiles jaxdem's step about 30 % faster with its classic
 loop emitters than with the MLIR fusion emitters it uses by default, and the
-compiled step runs as fast (``benchmarks/README.md``: chunk compile 3.6 -> 2.6 s
-on a settled 1,000-rod pile and 6.9 -> 4.8 s on a cohesive deposition; step time
-equal within the noise; trajectories equal to 3e-13 w over 1,000 steps). A test
+compiled step runs as fast or faster (``python benchmarks/xla_option.py``, table
+in ``benchmarks/README.md``: chunk compile 3.5 -> 2.6 s on a settled 1,000-rod
+pile and 6.7 -> 4.6 s on a cohesive deposition; the step 5-12 % faster;
+trajectories equal to 3e-13 w over 1,000 steps). A test
 suite or a sweep of many small scenes is mostly compilation, so this is set by
 default:
 
