@@ -17,8 +17,8 @@ in ``aux``). Inactive slots have zero force and stay where they are.
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
+from .host_arrays import host_full
 from .state import Grains
 
 INTEGRATORS = ("verlet", "gear")
@@ -61,8 +61,7 @@ def verlet(force_fn, params, grains: Grains):
 def gear_init(grains: Grains) -> Grains:
     """Zero higher derivatives (a fresh start of the predictor-corrector)."""
     n = grains.angle.shape[0]
-    # made on the host (a set-up step: jnp.zeros would compile a program per shape)
-    return grains.replace(higher=jnp.asarray(np.zeros((n, 3, 3), grains.position.dtype)))
+    return grains.replace(higher=host_full((n, 3, 3), 0, grains.position.dtype))
 
 
 def gear_start(force_fn, dt, grains: Grains) -> Grains:

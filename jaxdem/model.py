@@ -23,6 +23,7 @@ from . import integrators, pairs
 from .deposition import empty_feed
 from .errors import MAX_OVERLAP
 from .forces import system_forces
+from .host_arrays import host_full, host_stack
 from .neighbors import build, empty_contacts, resized
 from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
                      dynamic_overlap, feed_rate, first_fall_time, float32_spacing,
@@ -121,19 +122,13 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
     )
 
 
-def _full(shape, value, dtype):
-    """A constant array made on the host (``jnp.full`` would compile one program per
-    shape: a setup of many small scenes paid seconds for them)."""
-    return jnp.asarray(np.full(shape, value, dtype))
-
-
 def _empty_grains(n: int, dtype, gear: bool) -> Grains:
-    z = lambda shape, dtype: _full(shape, 0, dtype)  # noqa: E731
+    z = lambda shape, dtype: host_full(shape, 0, dtype)  # noqa: E731
     grains = Grains(
-        position=_full((n, 2), PARK, dtype), angle=z((n,), dtype), velocity=z((n, 2), dtype),
+        position=host_full((n, 2), PARK, dtype), angle=z((n,), dtype), velocity=z((n, 2), dtype),
         angular_velocity=z((n,), dtype), acceleration=z((n, 2), dtype),
         angular_acceleration=z((n,), dtype), half_length=z((n,), dtype), radius=z((n,), dtype),
-        mass=_full((n,), 1, dtype), inertia=_full((n,), 1, dtype), active=z((n,), bool),
+        mass=host_full((n,), 1, dtype), inertia=host_full((n,), 1, dtype), active=z((n,), bool),
     )
     return integrators.gear_init(grains) if gear else grains
 
@@ -144,7 +139,7 @@ def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
     return SimState(
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,
         step=jnp.array(0, jnp.int32), kinetic_energy=jnp.asarray(0.0, dtype),
-        touching=_full((model.n_slots,), 0, jnp.int32),
+        touching=host_full((model.n_slots,), 0, jnp.int32),
         force_residual=jnp.asarray(jnp.inf, dtype),
         error=jnp.array(0, jnp.int32), error_step=jnp.array(-1, jnp.int32),
         error_grain=jnp.array(-1, jnp.int32), error_value=jnp.asarray(0.0, dtype),
@@ -244,7 +239,6 @@ def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
         quench=any(m.quench for m in models),
     )
     sims = [_deposition_state(sc, model, p) for sc, (_, p) in zip(scenes, parts)]
-    from .runner import host_stack
     params = jax.tree_util.tree_map(host_stack, *[s.params for s in sims])
     state = jax.tree_util.tree_map(host_stack, *[s.state for s in sims])
     return Simulation(model, params, state)
@@ -290,9 +284,9 @@ def prepare_configuration(scene: Scene, position, angle, velocity=None, angular_
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     grains = Grains(
         position=f(position), angle=f(angle), velocity=f(v), angular_velocity=f(om),
-        acceleration=_full((n, 2), 0, dtype), angular_acceleration=_full((n,), 0, dtype),
+        acceleration=host_full((n, 2), 0, dtype), angular_acceleration=host_full((n,), 0, dtype),
         half_length=f(a), radius=f(r), mass=f(mass), inertia=f(inertia),
-        active=_full((n,), True, bool))
+        active=host_full((n,), True, bool))
     if scene.integrator == "gear":
         grains = integrators.gear_init(grains)
     state = _initial_state(model, grains, scene.seed, dtype)

@@ -23,6 +23,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from . import pairs
+from .host_arrays import host_full
 from .geometry import Body, N_SLOTS, segment_distance
 from .state import Contacts, Grains, Model, Params
 
@@ -62,8 +63,7 @@ def sentinel(model: Model) -> int:
 
 def empty_contacts(model: Model, dtype) -> Contacts:
     n, k = model.n_slots, model.capacity
-    # made on the host: jnp.full compiles a program per shape
-    full = lambda shape, value, dtype: jnp.asarray(np.full(shape, value, dtype))  # noqa: E731
+    full = host_full
     return Contacts(
         neighbors=full((n, k), sentinel(model), np.int32),
         mirror=full((n, k), n * k, np.int32),

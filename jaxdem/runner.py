@@ -25,6 +25,7 @@ import numpy as np
 
 from . import pairs
 from .errors import CapacityError, SimulationError
+from .host_arrays import host_stack
 from .model import Simulation
 from .neighbors import build
 from .state import Model, Params, SimState
@@ -49,21 +50,6 @@ def stack(sims) -> Simulation:
     params = jax.tree_util.tree_map(host_stack, *[s.params for s in sims])
     state = jax.tree_util.tree_map(host_stack, *[s.state for s in sims])
     return Simulation(sims[0].model, params, state)
-
-
-def host_stack(*arrays):
-    """``jnp.stack`` done on the host: setting up a batch compiles nothing (a
-    ``jnp.stack`` compiles a program per shape and count). The result lives where
-    the inputs do: on their one device if they are committed to it, else uncommitted;
-    inputs spread over several devices are stacked by ``jnp.stack``."""
-    first = arrays[0]
-    devices = getattr(getattr(first, "sharding", None), "device_set", ())
-    if len(devices) > 1:
-        return jnp.stack(arrays)
-    stacked = np.stack([np.asarray(a) for a in arrays])
-    if getattr(first, "committed", False):
-        return jax.device_put(stacked, next(iter(devices)))
-    return jnp.asarray(stacked)
 
 
 def batched(sim: Simulation) -> Simulation:
