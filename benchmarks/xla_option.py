@@ -8,6 +8,11 @@ compiles its chunk (persistent cache off), and times the best of 5 chunks.
 
     python benchmarks/xla_option.py                      # pile-1000, deposition-500-coh
     python benchmarks/xla_option.py --scenes pile-1000-coh --rounds 3 --steps 500
+
+``--extra FLAGS`` compares jaxdem's defaults against jaxdem's defaults plus
+``FLAGS`` instead (a candidate option, before it becomes a default):
+
+    python benchmarks/xla_option.py --extra "--xla_cpu_experimental_ynn_fusion_type="
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ def main(argv=None):
     ap.add_argument("--scenes", nargs="*", default=["pile-1000", "deposition-500-coh"])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--extra", default=None,
+                    help="XLA flags added to jaxdem's defaults on the second side")
     ap.add_argument("--one", nargs=2, metavar=("SCENE", "STEPS"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
@@ -56,11 +63,17 @@ def main(argv=None):
     print("| scene | XLA option | compile [s] (each round) | ms/step (each round) |")
     print("|---|---|---|---|")
     for scene in args.scenes:
-        rows = {"XLA defaults": [], "jaxdem default": []}
+        if args.extra is None:
+            sides = (("XLA defaults", "0", ""), ("jaxdem default", "1", ""))
+        else:
+            sides = (("jaxdem default", "1", ""), (f"jaxdem default {args.extra}", "1", args.extra))
+        rows = {label: [] for label, _, _ in sides}
         for _ in range(args.rounds):
-            for label, value in (("XLA defaults", "0"), ("jaxdem default", "1")):
+            for label, value, extra in sides:
                 env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
                 env["JAXDEM_XLA_DEFAULTS"] = value
+                if extra:
+                    env["XLA_FLAGS"] = extra
                 out = subprocess.run([sys.executable, __file__, "--one", scene, str(args.steps)],
                                      capture_output=True, text=True, env=env, check=True)
                 rows[label].append(json.loads(out.stdout.strip().splitlines()[-1]))

@@ -1,27 +1,40 @@
-"""The XLA option jaxdem sets for its CPU programs, before JAX starts a backend.
+"""The XLA options jaxdem sets for its CPU programs, before JAX starts a backend.
 
-XLA's CPU backend compiles jaxdem's step about 30 % faster with its classic
-loop emitters than with the MLIR fusion emitters it uses by default, and the
-compiled step runs as fast or faster (``python benchmarks/xla_option.py``, table
-in ``benchmarks/README.md``: chunk compile 3.5 -> 2.6 s on a settled 1,000-rod
-pile and 6.7 -> 4.6 s on a cohesive deposition; the step 5-12 % faster;
-trajectories equal to 3e-13 w over 1,000 steps). A test
-suite or a sweep of many small scenes is mostly compilation, so this is set by
-default:
+Both measured on jaxdem's step by ``python benchmarks/xla_option.py`` (one process
+per side, alternated; tables in ``benchmarks/README.md``):
 
-- only while no JAX backend has started (the option is read when one starts);
-- only on the jaxlib versions it was measured on (an option XLA does not know
+- ``--xla_cpu_use_fusion_emitters=false``: XLA's classic loop emitters instead of
+  its MLIR fusion emitters compile the step about 30 % faster (chunk compile 3.5
+  -> 2.6 s on a settled 1,000-rod pile, 6.7 -> 4.6 s on a cohesive deposition), and
+  the compiled step runs as fast or faster (5-12 %). A test suite or a sweep of
+  many small scenes is mostly compilation.
+- ``--xla_cpu_experimental_ynn_fusion_type=`` (no YNNPACK fusions): XLA hands the
+  step's small reductions (sums over a pair's four contact slots) to YNNPACK,
+  which runs each on one thread; XLA's own loop fusions split them over the
+  cores. On two cores the step is 1.15-1.5x faster (best of six alternated
+  rounds: settled 1,000-rod pile 1.27 -> 1.09 ms, cohesive deposition 1.28 ->
+  0.83 ms); on one core it changes nothing.
+
+Each changes results at round-off only: the loop emitters move the cohesive
+reference scene by 3e-13 w over 1,000 steps, the YNNPACK option leaves the three
+reference scenes of ``tests/test_trajectories.py`` bit for bit. On a settled
+1,000-rod pile positions then differ by up to 1.7e-5 w after 1,200 steps, which is
+that pile's own sensitivity (one grain moved by 1e-15 w spreads to 1e-4 w in 1,000
+steps: frictional contacts switching between sticking and sliding). They are set:
+
+- only while no JAX backend has started (options are read when one starts);
+- only on the jaxlib versions they were measured on (an option XLA does not know
   aborts the process, so a newer jaxlib is left at its defaults);
-- never when ``XLA_FLAGS`` already names the option, or when the environment
-  sets ``JAXDEM_XLA_DEFAULTS=0``.
+- never over an option ``XLA_FLAGS`` already names (each option on its own), and
+  not at all when the environment sets ``JAXDEM_XLA_DEFAULTS=0``.
 """
 
 from __future__ import annotations
 
 import os
 
-OPTION = "xla_cpu_use_fusion_emitters"
-FLAG = f"--{OPTION}=false"
+OPTIONS = {"xla_cpu_use_fusion_emitters": "false", "xla_cpu_experimental_ynn_fusion_type": ""}
+FLAGS = tuple(f"--{name}={value}" for name, value in OPTIONS.items())
 MEASURED_ON = ((0, 10), (0, 11))  # jaxlib versions [from, to) with the option, measured
 
 
@@ -44,15 +57,17 @@ def _backend_started() -> bool:
 
 
 def apply() -> bool:
-    """Add :data:`FLAG` to ``XLA_FLAGS`` where it is safe and wanted; True if it did."""
+    """Add each of :data:`FLAGS` to ``XLA_FLAGS`` where it is safe and wanted; True if
+    any was added."""
     if os.environ.get("JAXDEM_XLA_DEFAULTS", "1") == "0":
-        return False
-    flags = os.environ.get("XLA_FLAGS", "")
-    if OPTION in flags:
         return False
     if not MEASURED_ON[0] <= _jaxlib_version() < MEASURED_ON[1]:
         return False
     if _backend_started():
         return False
-    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    flags = os.environ.get("XLA_FLAGS", "")
+    new = [flag for name, flag in zip(OPTIONS, FLAGS) if f"--{name}=" not in flags]
+    if not new:
+        return False
+    os.environ["XLA_FLAGS"] = " ".join([flags] + new).strip()
     return True

@@ -1,4 +1,4 @@
-"""jaxdem's default XLA option for CPU (jaxdem.xla_options): set only where it is safe."""
+"""jaxdem's default XLA options for CPU (jaxdem.xla_options): set only where it is safe."""
 
 import os
 import subprocess
@@ -21,13 +21,16 @@ def _apply(monkeypatch, flags=None, version=(0, 10), started=False, opt_out=None
 
 
 def test_option_added_only_where_safe_and_wanted(monkeypatch):
-    assert _apply(monkeypatch) == (True, xla_options.FLAG)
+    both = " ".join(xla_options.FLAGS)
+    assert _apply(monkeypatch) == (True, both)
     # other flags are kept
     assert _apply(monkeypatch, flags="--xla_force_host_platform_device_count=2") == (
-        True, "--xla_force_host_platform_device_count=2 " + xla_options.FLAG)
-    # the user's own choice of the option wins
+        True, "--xla_force_host_platform_device_count=2 " + both)
+    # the user's own choice of an option wins; the other is still added
     own = "--xla_cpu_use_fusion_emitters=true"
-    assert _apply(monkeypatch, flags=own) == (False, own)
+    assert _apply(monkeypatch, flags=own) == (True, own + " " + xla_options.FLAGS[1])
+    own_both = own + " --xla_cpu_experimental_ynn_fusion_type=reduce"
+    assert _apply(monkeypatch, flags=own_both) == (False, own_both)
     # opted out, a backend already started, or a jaxlib it was not measured on: untouched
     assert _apply(monkeypatch, opt_out="0") == (False, None)
     assert _apply(monkeypatch, started=True) == (False, None)
@@ -37,12 +40,12 @@ def test_option_added_only_where_safe_and_wanted(monkeypatch):
 
 def test_a_fresh_process_gets_the_option_and_xla_accepts_it():
     code = ("import os, jaxdem, jax.numpy as jnp, jaxlib; "
-            "print(os.environ.get('XLA_FLAGS'), jaxlib.__version__, float(jnp.ones(3).sum()))")
+            "print(os.environ.get('XLA_FLAGS'), jaxlib.__version__, float(jnp.ones(3).sum()), sep='|')")
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXDEM_XLA_DEFAULTS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env=dict(env, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT))
     assert out.returncode == 0, out.stderr[-2000:]
-    flags, version, total = out.stdout.split()
+    flags, version, total = out.stdout.strip().split('|')
     lo, hi = xla_options.MEASURED_ON
     measured = lo <= tuple(int(p) for p in version.split(".")[:2]) < hi
-    assert (flags == xla_options.FLAG) == measured and float(total) == 3.0
+    assert (flags == " ".join(xla_options.FLAGS)) == measured and float(total) == 3.0
