@@ -11,9 +11,10 @@ per side, alternated; tables in ``benchmarks/README.md``):
 - ``--xla_cpu_experimental_ynn_fusion_type=`` (no YNNPACK fusions): XLA hands the
   step's small reductions (sums over a pair's four contact slots) to YNNPACK,
   which runs each on one thread; XLA's own loop fusions split them over the
-  cores. On two cores the step is 1.15-1.5x faster (best of six alternated
+  cores. On two cores the step is 1.16-1.55x faster (best of 5-6 alternated
   rounds: settled 1,000-rod pile 1.27 -> 1.09 ms, cohesive deposition 1.28 ->
-  0.83 ms); on one core it changes nothing.
+  0.83 ms); on one core it changes nothing. Measured on jaxlib 0.10.2, so set
+  from that version on.
 
 Each changes results at round-off only: the loop emitters move the cohesive
 reference scene by 3e-13 w over 1,000 steps, the YNNPACK option leaves the three
@@ -33,18 +34,26 @@ from __future__ import annotations
 
 import os
 
-OPTIONS = {"xla_cpu_use_fusion_emitters": "false", "xla_cpu_experimental_ynn_fusion_type": ""}
-FLAGS = tuple(f"--{name}={value}" for name, value in OPTIONS.items())
-MEASURED_ON = ((0, 10), (0, 11))  # jaxlib versions [from, to) with the option, measured
+# (option, value, jaxlib versions [from, to) it was measured on)
+OPTIONS = (("xla_cpu_use_fusion_emitters", "false", (0, 10, 0), (0, 11, 0)),
+           ("xla_cpu_experimental_ynn_fusion_type", "", (0, 10, 2), (0, 11, 0)))
+FLAGS = tuple(f"--{name}={value}" for name, value, _, _ in OPTIONS)
+
+
+def flags_for(version: tuple) -> tuple:
+    """The flags of :data:`OPTIONS` measured on jaxlib ``version`` (major, minor, patch)."""
+    return tuple(flag for (_, _, lo, hi), flag in zip(OPTIONS, FLAGS) if lo <= version < hi)
 
 
 def _jaxlib_version() -> tuple:
     try:
         import jaxlib
 
-        return tuple(int(p) for p in jaxlib.__version__.split(".")[:2])
+        parts = [int("".join(c for c in p if c.isdigit()) or 0)
+                 for p in jaxlib.__version__.split(".")[:3]]
+        return tuple(parts + [0] * (3 - len(parts)))
     except (ImportError, ValueError, AttributeError):
-        return (0, 0)
+        return (0, 0, 0)
 
 
 def _backend_started() -> bool:
@@ -61,12 +70,11 @@ def apply() -> bool:
     any was added."""
     if os.environ.get("JAXDEM_XLA_DEFAULTS", "1") == "0":
         return False
-    if not MEASURED_ON[0] <= _jaxlib_version() < MEASURED_ON[1]:
-        return False
-    if _backend_started():
+    measured = flags_for(_jaxlib_version())
+    if not measured or _backend_started():
         return False
     flags = os.environ.get("XLA_FLAGS", "")
-    new = [flag for name, flag in zip(OPTIONS, FLAGS) if f"--{name}=" not in flags]
+    new = [flag for flag in measured if flag.split("=")[0] + "=" not in flags]
     if not new:
         return False
     os.environ["XLA_FLAGS"] = " ".join([flags] + new).strip()

@@ -9,7 +9,7 @@ from jaxdem import xla_options
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _apply(monkeypatch, flags=None, version=(0, 10), started=False, opt_out=None):
+def _apply(monkeypatch, flags=None, version=(0, 10, 2), started=False, opt_out=None):
     for name, value in (("XLA_FLAGS", flags), ("JAXDEM_XLA_DEFAULTS", opt_out)):
         if value is None:
             monkeypatch.delenv(name, raising=False)
@@ -34,8 +34,10 @@ def test_option_added_only_where_safe_and_wanted(monkeypatch):
     # opted out, a backend already started, or a jaxlib it was not measured on: untouched
     assert _apply(monkeypatch, opt_out="0") == (False, None)
     assert _apply(monkeypatch, started=True) == (False, None)
-    assert _apply(monkeypatch, version=(0, 11)) == (False, None)
-    assert _apply(monkeypatch, version=(0, 4)) == (False, None)
+    assert _apply(monkeypatch, version=(0, 11, 0)) == (False, None)
+    assert _apply(monkeypatch, version=(0, 4, 30)) == (False, None)
+    # each option only from the jaxlib it was measured on
+    assert _apply(monkeypatch, version=(0, 10, 0)) == (True, xla_options.FLAGS[0])
 
 
 def test_a_fresh_process_gets_the_option_and_xla_accepts_it():
@@ -46,6 +48,5 @@ def test_a_fresh_process_gets_the_option_and_xla_accepts_it():
                          env=dict(env, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT))
     assert out.returncode == 0, out.stderr[-2000:]
     flags, version, total = out.stdout.strip().split('|')
-    lo, hi = xla_options.MEASURED_ON
-    measured = lo <= tuple(int(p) for p in version.split(".")[:2]) < hi
-    assert (flags == " ".join(xla_options.FLAGS)) == measured and float(total) == 3.0
+    expected = " ".join(xla_options.flags_for(xla_options._jaxlib_version())) or "None"
+    assert flags == expected and float(total) == 3.0
