@@ -63,15 +63,14 @@ def sentinel(model: Model) -> int:
 
 def empty_contacts(model: Model, dtype) -> Contacts:
     n, k = model.n_slots, model.capacity
-    full = host_full
     return Contacts(
-        neighbors=full((n, k), sentinel(model), np.int32),
-        mirror=full((n, k), n * k, np.int32),
-        pair_spring=full((n, k, N_SLOTS), 0, dtype),
-        pair_energy=full((n, k), np.nan, dtype),
-        pair_load=full((n, k, 4), 0, dtype),
-        pairs=full((pairs.capacity(model),), n * k, np.int32),
-        reference_ends=full((n, 4), _FAR, dtype),
+        neighbors=host_full((n, k), sentinel(model), np.int32),
+        mirror=host_full((n, k), n * k, np.int32),
+        pair_spring=host_full((n, k, N_SLOTS), 0, dtype),
+        pair_energy=host_full((n, k), np.nan, dtype),
+        pair_load=host_full((n, k, 4), 0, dtype),
+        pairs=host_full((pairs.capacity(model),), n * k, np.int32),
+        reference_ends=host_full((n, 4), _FAR, dtype),
         overflow=jnp.array(False),
         max_neighbors=jnp.array(0, jnp.int32),
         max_cell=jnp.array(0, jnp.int32),

@@ -14,7 +14,7 @@ per side, alternated; tables in ``benchmarks/README.md``):
   cores. On two cores the step is 1.16-1.55x faster (best of 5-6 alternated
   rounds: settled 1,000-rod pile 1.27 -> 1.09 ms, cohesive deposition 1.28 ->
   0.83 ms); on one core it changes nothing. Measured on jaxlib 0.10.2, so set
-  from that version on.
+  from 0.10.2 to the last 0.10 release.
 
 Each changes results at round-off only: the loop emitters move the cohesive
 reference scene by 3e-13 w over 1,000 steps, the YNNPACK option leaves the three
