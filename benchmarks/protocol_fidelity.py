@@ -65,6 +65,9 @@ SOFT = 50.0  # the fast protocol's softening: k_n = 20 N/m^1.5, contacts 4.8x lo
 # grains enter 3 w above the surface at the speed of the fall from the top band, 4x the
 # top insertion's room-limited feed, and the quench starts 0.1 s after the feed at the latest
 FALL = dict(insertion="fall", drop_height=3.0, feed_rate=1000.0, quench_after=0.1)
+# the quench 0.05 s after the last grain's first impact at the latest, with Cundall's local
+# damping beside the contact damping (Scene.quench_local_damping)
+LOCAL = dict(quench_after=0.05, quench_local_damping=0.7)
 
 
 def _fast(**changes):
@@ -100,6 +103,10 @@ ROWS = {
                    "feed 1000/s (4x), quench 0.1 s after the feed", _paper(**FALL)),
     "fast-fall": (f"k_n / {SOFT:g} (restitution kept) and the insertion, feed and quench of "
                   "paper-fall", _fast(**FALL)),
+    "paper-quench": ("paper's contact; quench (contact damping x 100) 0.05 s after the feed "
+                     "at the latest", _paper(quench_after=LOCAL["quench_after"])),
+    "paper-local": ("paper's contact; quench 0.05 s after the feed at the latest, with local "
+                    "damping 0.7 (Cundall)", _paper(**LOCAL)),
 }
 
 
@@ -139,7 +146,8 @@ def _one(row: str, d: float, bo: float, seed: int, core, out_dir: str) -> str:
             json.dump(dict(wall_seconds_total=previous + wall), f)
         return f"{row} {run_name(d, bo, seed)}: exit {proc.returncode}: {proc.stderr.strip()[-300:]}"
     info = dict(row=row, aspect=d, bond=bo, seed=seed, wall_seconds_total=previous + wall,
-                cores=1 if core is not None else os.cpu_count(), log=proc.stdout.strip()[-400:])
+                cores=1 if core is not None else os.cpu_count(),
+                log=proc.stdout.strip()[-400:].replace(os.path.dirname(HERE) + os.sep, ""))
     tmp = stem + ".json.tmp"
     with open(tmp, "w") as f:
         json.dump(info, f, indent=1)

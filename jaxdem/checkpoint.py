@@ -128,6 +128,7 @@ UPGRADES = {
     "params.quench_threshold": lambda a: np.full_like(a["params.dt"], 1e-3),
     "params.stall_steps": _stall_steps,
     "params.quench_steps": lambda a: np.full_like(a["params.feed_interval"], -1),
+    "params.local_damping": lambda a: np.zeros_like(a["params.dt"]),
     "params.release_height": lambda a: np.asarray(a["params.insert_height"]),
     "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
     "state.feed.settle_step": lambda a: np.full_like(a["state.feed.feed_end_step"], -1),

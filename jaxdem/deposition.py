@@ -200,6 +200,26 @@ def quenched(params: Params, state: SimState) -> Params:
     return params.replace(gamma_n=params.gamma_n * boost, gamma_t=params.gamma_t * boost)
 
 
+def locally_damped(model: Model, params: Params, state: SimState, grains, force, torque):
+    """Cundall's local non-viscous damping (``Scene.quench_local_damping``, ``alpha``):
+    each component of the net force ``(N, 2)`` and the torque ``(N,)`` scaled by ``1 -
+    alpha sign(F v)``, ``v`` the velocity (angular velocity) of ``grains`` (Verlet: the
+    half-step one). In a deposition it acts once settled, with the quench; in an
+    explicit configuration from the start. Over an oscillation in any potential it
+    keeps ``(1 - alpha) / (1 + alpha)`` of the kinetic energy per half cycle, whatever
+    the frequency or the mode (a bonded cluster rocking as a rigid body included);
+    under a steady force it scales the acceleration by ``1 - alpha`` without imposing
+    a terminal speed (a toppling rod topples, slower)."""
+    alpha = params.local_damping
+    if model.deposition:
+        alpha = jnp.where(state.feed.settled, alpha, 0.0)
+
+    def damp(f, v):
+        return f * (1.0 - alpha * jnp.sign(f * v))
+
+    return damp(force, grains.velocity), damp(torque, grains.angular_velocity)
+
+
 def empty_feed(seed: int) -> Feed:
     return Feed(
         key=jax.random.PRNGKey(seed),

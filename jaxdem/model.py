@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import integrators, pairs
-from .deposition import empty_feed
+from .deposition import empty_feed, locally_damped
 from .errors import MAX_OVERLAP
 from .forces import system_forces
 from .host_arrays import host_full, host_stack
@@ -119,6 +119,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         quench_steps=jnp.asarray(
             int(math.ceil((scene.quench_after + first_fall_time(scene)) / dt))
             if scene.quench_after > 0 else -1, jnp.int32),
+        local_damping=f(scene.quench_local_damping),
     )
 
 
@@ -158,6 +159,7 @@ def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gr
         damping=scene.gamma_t > 0 and scene.gamma_n_over_gamma_t > 0,
         gravity=gravity and scene.gravity > 0, deposition=deposition, insertion=scene.insertion,
         quench=deposition and scene.quench_damping != 1.0 and scene.gamma_t > 0,
+        local_damping=scene.quench_local_damping > 0,
     )
 
 
@@ -237,6 +239,7 @@ def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:
         damping=any(m.damping for m in models),
         gravity=any(m.gravity for m in models),
         quench=any(m.quench for m in models),
+        local_damping=any(m.local_damping for m in models),
     )
     sims = [_deposition_state(sc, model, p) for sc, (_, p) in zip(scenes, parts)]
     params = jax.tree_util.tree_map(host_stack, *[s.params for s in sims])
@@ -369,9 +372,12 @@ def with_accelerations(model: Model, params: Params, state: SimState) -> SimStat
     f = system_forces(model, params.replace(dt=jnp.zeros_like(params.dt)), state.grains,
                       state.contacts)
     g = state.grains
+    force, torque = f.force, f.torque
+    if model.local_damping:
+        force, torque = locally_damped(model, params, state, g, force, torque)
     act = g.active
-    acc = jnp.where(act[:, None], f.force / g.mass[:, None], 0.0)
-    ang = jnp.where(act, f.torque / g.inertia, 0.0)
+    acc = jnp.where(act[:, None], force / g.mass[:, None], 0.0)
+    ang = jnp.where(act, torque / g.inertia, 0.0)
     return state.replace(grains=g.replace(acceleration=acc, angular_acceleration=ang))
 
 
@@ -384,6 +390,8 @@ def gear_start(model: Model, params: Params, state: SimState) -> SimState:
     def force_fn(grains, h):
         f = system_forces(model, params.replace(dt=jnp.asarray(h, params.dt.dtype)), grains,
                           state.contacts)
+        if model.local_damping:
+            return locally_damped(model, params, state, grains, f.force, f.torque)
         return f.force, f.torque
 
     return state.replace(grains=integrators.gear_start(force_fn, params.dt, state.grains))

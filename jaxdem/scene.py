@@ -84,6 +84,18 @@ class Scene:
             energy (0, default: no time trigger). A cohesive pile of nearly
             elastic grains rings on its bonds (kinetic energy at 1e-3 to 1e-1 of
             its peak for seconds) and never meets the threshold.
+        quench_local_damping: Cundall's local non-viscous damping during the quench
+            (0 <= alpha < 1; 0, default: none): each component of a grain's net
+            force and its torque is scaled by ``1 - alpha sign(F v)`` (``v`` the
+            velocity or angular velocity of that component), the scheme of PFC and
+            YADE for reaching static equilibrium. It removes the fraction of each
+            oscillation's energy that ``alpha`` sets, whatever the mode, so it
+            damps what contact damping cannot: bonded clusters rocking and rolling
+            as rigid bodies. A grain still accelerating under an unbalanced force
+            keeps ``1 - alpha`` of it (a toppling rod slows, it does not creep as
+            under a viscous drag, whose terminal speed falls with the drag). In
+            an explicit configuration (``prepare_configuration``: no feed) it acts
+            from the first step.
         seed: PRNG seed; the same seed reproduces a run exactly.
     Numerics:
         integrator: ``"verlet"`` (velocity Verlet) or ``"gear"`` (fifth-order
@@ -123,6 +135,7 @@ class Scene:
     quench_damping: float = 1.0
     quench_threshold: float = 1e-3
     quench_after: float = 0.0
+    quench_local_damping: float = 0.0
     seed: int = 0
     integrator: str = "verlet"
     dt: float = 0.0
@@ -247,6 +260,8 @@ def _validate(s: Scene):
         _require(getattr(s, name) >= 0.0, f"{name}: must be >= 0, got {getattr(s, name)}")
     _require(s.quench_damping >= 1.0, f"quench_damping: must be >= 1, got {s.quench_damping}")
     _require(s.quench_after >= 0.0, f"quench_after: must be >= 0 [s], got {s.quench_after}")
+    _require(0.0 <= s.quench_local_damping < 1.0,
+             f"quench_local_damping: must be in [0, 1), got {s.quench_local_damping}")
     _require(s.quench_threshold > 0.0, f"quench_threshold: must be > 0, got {s.quench_threshold}")
     _require(s.quench_damping == 1.0 or s.quench_threshold > s.relax_threshold,
              f"quench_threshold: must be above relax_threshold ({s.relax_threshold}), "

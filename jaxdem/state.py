@@ -38,6 +38,8 @@ class Model:
     insertion: str = "top"
     insert_candidates: int = 8  # random x tried per insertion
     quench: bool = False  # contact damping raised once settled (Scene.quench_damping)
+    local_damping: bool = False  # Cundall damping (Scene.quench_local_damping): once settled
+    # in a deposition, from the start in a configuration
 
     def with_capacity(self, capacity=None, cell_capacity=None, pair_capacity=None) -> "Model":
         return dataclasses.replace(
@@ -88,6 +90,7 @@ class Params:
     quench_damping: jnp.ndarray  # factor on gamma_n, gamma_t once settled (1: none)
     quench_threshold: jnp.ndarray  # settled below this fraction of the peak kinetic energy
     quench_steps: jnp.ndarray  # int32, settled this many steps after the feed ended (-1: never)
+    local_damping: jnp.ndarray  # Cundall's alpha once settled (0: none)
 
 
 @pytree_dataclass

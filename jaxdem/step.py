@@ -75,6 +75,9 @@ def make_step(model: Model):
 
         def force_fn(grains):
             f = system_forces(model, params, grains, contacts, entries)
+            if model.local_damping:
+                return (*deposition.locally_damped(model, params, state, grains, f.force,
+                                                   f.torque), f)
             return f.force, f.torque, f
 
         grains, f = advance(force_fn, params, state.grains)

@@ -40,8 +40,11 @@ def test_fast_preset_keeps_the_papers_contact_where_grains_cohere(tmp_path):
         fast = preset_scene("fast", bond_number=bond)
         assert (fast.k_n, fast.gamma_t) == (paper.k_n, paper.gamma_t)
         assert fast.box_width_factor == 8.0 and fast.quench_damping > 1.0
+        # a cohesive pile rings on its bonds: its quench starts on time, with local damping
+        assert fast.quench_after > 0 and fast.quench_local_damping > 0
         assert parse("--bond", str(bond)) == fast
     assert preset_scene("fast", bond_number=0.0).k_n == pytest.approx(paper.k_n / SOFTENING)
+    assert preset_scene("fast", bond_number=0.0).quench_local_damping == 0.0
     assert preset_scene("fast", bond_number=1e4, k_n=50.0).k_n == 50.0  # a field still wins
     sweep = parse_sweep('[scene]\npreset = "fast"\nn_grains = 20\n[grid]\nbond_number = [0, 1e4]\n')
     assert [s.k_n for s in sweep.scenes] == [pytest.approx(paper.k_n / SOFTENING), paper.k_n]

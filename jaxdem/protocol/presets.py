@@ -9,9 +9,11 @@ every impact is the paper's, 0.99+), and with cohesion the paper's contact
 itself (:func:`contact_softening`); in both, grains released at the top of the
 box as in the paper, a box 8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
 to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
-settled) until the pile is static. What each of these trades does to the
-paper's observables is measured in ``benchmarks/protocol_fidelity.py`` (the
-README's fidelity table).
+settled) until the pile is static. A cohesive pile never meets the quench's kinetic
+threshold (its bonds ring), so with cohesion the quench starts 0.05 s after the last
+grain's first impact at the latest and adds Cundall's local damping
+(``COHESIVE_QUENCH``). What each of these trades does to the paper's observables is
+measured in ``benchmarks/protocol_fidelity.py`` (the README's fidelity table).
 
     preset_scene("fast", aspect_ratio=10.0, bond_number=1e4)
     preset_scene("paper", n_grains=6000)
@@ -37,6 +39,14 @@ PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0,
 FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
                      quench_damping=100.0)
 
+# what the fast protocol adds where grains cohere (Bo_g > 0): the quench at the latest
+# 0.05 s after the last grain's first impact, with Cundall's local damping 0.7 beside the
+# contact damping. Measured on 40 rods, d = 10, Bo_g = 1e4, the paper's contact, three
+# seeds (benchmarks/cohesive_relaxation.py): relaxed 2 of 3 against 1 of 3, in 126,000-
+# 134,000 steps after the quench started against 285,000 (the one the contact quench
+# relaxes); S and z of the relaxed piles the same to three digits (README, Protocols).
+COHESIVE_QUENCH = dict(quench_after=0.05, quench_local_damping=0.7)
+
 
 def contact_softening(name: str, bond_number: float) -> float:
     """The factor ``s`` by which a preset softens the paper's contact at ``bond_number``.
@@ -45,8 +55,10 @@ def contact_softening(name: str, bond_number: float) -> float:
     cohesive contact is not self-similar: the work to pull a bond apart from rest is
     ``F_c (0.9 d_c + 0.6 delta_eq)`` with ``delta_eq = (F_c / k_n)^(2/3)`` the resting
     overlap under the pull, which for the paper's grains is 10-40 times ``d_c``, so
-    the well deepens as ``s^(2/3)``: measured at d = 2, Bo_g = 1e4, the volume
-    fraction falls from 0.68 (paper) to 0.59 at ``s = 10`` and 0.51 at ``s = 50``.
+    the well deepens as ``s^(2/3)``. (The measured fall of the volume fraction with
+    ``s`` quoted here before, 0.68 -> 0.51 at d = 2, Bo_g = 1e4, came from runs on the
+    engine before the cohesion switch kept its debt; the paper-contact reference
+    re-run today gives 0.553, and the softened rows are to be re-run.)
     """
     return SOFTENING if name == "fast" and bond_number == 0 else 1.0
 
@@ -56,6 +68,8 @@ def preset_fields(name: str, bond_number: float = 0.0) -> dict:
     if name not in PRESETS:
         raise ConfigError(f"preset: expected one of {tuple(PRESETS)}, got {name!r}")
     fields = dict(PRESETS[name])
+    if name == "fast" and bond_number > 0:
+        fields.update(COHESIVE_QUENCH)
     factor = contact_softening(name, bond_number)
     if factor != 1.0:
         soft = soften(Scene(**fields), factor)
