@@ -209,7 +209,10 @@ def locally_damped(model: Model, params: Params, state: SimState, grains, force,
     keeps ``(1 - alpha) / (1 + alpha)`` of the kinetic energy per half cycle, whatever
     the frequency or the mode (a bonded cluster rocking as a rigid body included);
     under a steady force it scales the acceleration by ``1 - alpha`` without imposing
-    a terminal speed (a toppling rod topples, slower)."""
+    a terminal speed (a toppling rod topples, slower). Without it in the model
+    (``Model.local_damping``) the forces come back untouched and nothing is compiled."""
+    if not model.local_damping:
+        return force, torque
     alpha = params.local_damping
     if model.deposition:
         alpha = jnp.where(state.feed.settled, alpha, 0.0)

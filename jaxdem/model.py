@@ -372,9 +372,7 @@ def with_accelerations(model: Model, params: Params, state: SimState) -> SimStat
     f = system_forces(model, params.replace(dt=jnp.zeros_like(params.dt)), state.grains,
                       state.contacts)
     g = state.grains
-    force, torque = f.force, f.torque
-    if model.local_damping:
-        force, torque = locally_damped(model, params, state, g, force, torque)
+    force, torque = locally_damped(model, params, state, g, f.force, f.torque)
     act = g.active
     acc = jnp.where(act[:, None], force / g.mass[:, None], 0.0)
     ang = jnp.where(act, torque / g.inertia, 0.0)
@@ -390,9 +388,7 @@ def gear_start(model: Model, params: Params, state: SimState) -> SimState:
     def force_fn(grains, h):
         f = system_forces(model, params.replace(dt=jnp.asarray(h, params.dt.dtype)), grains,
                           state.contacts)
-        if model.local_damping:
-            return locally_damped(model, params, state, grains, f.force, f.torque)
-        return f.force, f.torque
+        return locally_damped(model, params, state, grains, f.force, f.torque)
 
     return state.replace(grains=integrators.gear_start(force_fn, params.dt, state.grains))
 

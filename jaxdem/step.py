@@ -75,10 +75,9 @@ def make_step(model: Model):
 
         def force_fn(grains):
             f = system_forces(model, params, grains, contacts, entries)
-            if model.local_damping:
-                return (*deposition.locally_damped(model, params, state, grains, f.force,
-                                                   f.torque), f)
-            return f.force, f.torque, f
+            force, torque = deposition.locally_damped(model, params, state, grains, f.force,
+                                                      f.torque)
+            return force, torque, f
 
         grains, f = advance(force_fn, params, state.grains)
         contacts = contacts.replace(pair_spring=entries.put(contacts.pair_spring,
