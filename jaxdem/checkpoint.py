@@ -131,6 +131,9 @@ UPGRADES = {
     "params.local_damping": lambda a: np.zeros_like(a["params.dt"]),
     "params.release_height": lambda a: np.asarray(a["params.insert_height"]),
     "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
+    # the older quench_steps counted from the feed's end (the longest first fall included)
+    "state.feed.landed_step": lambda a: np.asarray(a["state.feed.feed_end_step"]),
+    "state.feed.has_landed": lambda a: np.asarray(a["state.grains.active"]),
     "state.feed.settle_step": lambda a: np.full_like(a["state.feed.feed_end_step"], -1),
     "state.feed.last_insert": lambda a: np.asarray(a["state.step"], np.int32),
 }

@@ -96,7 +96,8 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     next_insert = jnp.where(go, state.step + params.feed_interval,
                             jnp.where(is_due, state.step + 1, feed.next_insert))
     feed = feed.replace(inserted=feed.inserted + go.astype(jnp.int32), next_insert=next_insert,
-                        last_insert=jnp.where(go, state.step, feed.last_insert))
+                        last_insert=jnp.where(go, state.step, feed.last_insert),
+                        has_landed=put(feed.has_landed, False))
     return state.replace(grains=grains, feed=feed)
 
 
@@ -151,9 +152,10 @@ def progress(params: Params, state: SimState) -> SimState:
     force taken without the dashpots (springs, friction within its bound,
     cohesion and weight: what holds the grain at rest). Settled is
     the same with ``quench_threshold`` for the kinetic energy and no force
-    test, or ``quench_steps`` after the feed ended whatever the kinetic energy (when
-    set; it includes the longest first fall, so no grain is quenched before its
-    first impact); it stays set once met and switches the quench on
+    test, or ``quench_steps`` after every grain has landed whatever the kinetic
+    energy (when set; counted from :attr:`Feed.landed_step`, the first step at which
+    the feed has ended and every grain has touched something since its insertion,
+    so no grain is quenched before its first impact); it stays set once met and switches the quench on
     (:func:`quenched`).
     """
     feed = state.feed
@@ -165,14 +167,19 @@ def progress(params: Params, state: SimState) -> SimState:
     g = state.grains
     landed = jnp.all(~g.active | (state.touching > 0))
     balanced = state.force_residual < params.relax_force
-    late = (params.quench_steps >= 0) & (state.step - feed_end >= params.quench_steps)
-    settled = ((~feeding) & landed & (ke < params.quench_threshold * reference)) | (
-        (~feeding) & late)
+    has_landed = feed.has_landed | (state.touching > 0)
+    all_landed = jnp.all(~g.active | has_landed)
+    landed_step = jnp.where((feed.landed_step < 0) & (~feeding) & all_landed, state.step,
+                            feed.landed_step)
+    late = ((params.quench_steps >= 0) & (landed_step >= 0)
+            & (state.step - landed_step >= params.quench_steps))
+    settled = ((~feeding) & landed & (ke < params.quench_threshold * reference)) | late
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
     out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
     state = _stalled(params, state, feeding)
     first = settled & ~feed.settled
-    feed = feed.replace(ke_reference=reference, feed_end_step=feed_end,
+    feed = feed.replace(ke_reference=reference, feed_end_step=feed_end, has_landed=has_landed,
+                        landed_step=landed_step,
                         settled=feed.settled | settled,
                         settle_step=jnp.where(first, state.step, feed.settle_step),
                         relaxed=feed.relaxed | relaxed,
@@ -223,7 +230,7 @@ def locally_damped(model: Model, params: Params, state: SimState, grains, force,
     return damp(force, grains.velocity), damp(torque, grains.angular_velocity)
 
 
-def empty_feed(seed: int) -> Feed:
+def empty_feed(seed: int, n_slots: int) -> Feed:
     return Feed(
         key=jax.random.PRNGKey(seed),
         inserted=jnp.array(0, jnp.int32),
@@ -231,6 +238,8 @@ def empty_feed(seed: int) -> Feed:
         last_insert=jnp.array(0, jnp.int32),
         ke_reference=jnp.array(0.0),
         feed_end_step=jnp.array(-1, jnp.int32),
+        has_landed=jnp.zeros((n_slots,), bool),
+        landed_step=jnp.array(-1, jnp.int32),
         settled=jnp.array(False),
         settle_step=jnp.array(-1, jnp.int32),
         relaxed=jnp.array(False),

@@ -26,7 +26,7 @@ from .forces import system_forces
 from .host_arrays import host_full, host_stack
 from .neighbors import build, empty_contacts, resized
 from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
-                     dynamic_overlap, feed_rate, first_fall_time, float32_spacing,
+                     dynamic_overlap, feed_rate, float32_spacing,
                      grain_constants, relax_force, release_height, resting_overlap, time_step,
                      warn_unstable)
 from .scene import ConfigError, Scene
@@ -117,7 +117,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
         quench_damping=f(scene.quench_damping), quench_threshold=f(scene.quench_threshold),
         quench_steps=jnp.asarray(
-            int(math.ceil((scene.quench_after + first_fall_time(scene)) / dt))
+            int(math.ceil(scene.quench_after / dt))
             if scene.quench_after > 0 else -1, jnp.int32),
         local_damping=f(scene.quench_local_damping),
     )
@@ -135,7 +135,7 @@ def _empty_grains(n: int, dtype, gear: bool) -> Grains:
 
 
 def _initial_state(model: Model, grains: Grains, seed: int, dtype) -> SimState:
-    feed = empty_feed(seed)
+    feed = empty_feed(seed, grains.active.shape[0])
     feed = feed.replace(ke_reference=jnp.asarray(0.0, dtype))
     return SimState(
         grains=grains, contacts=empty_contacts(model, dtype), feed=feed,

@@ -69,14 +69,6 @@ def box_geometry(scene: Scene):
     return band, top
 
 
-def first_fall_time(scene: Scene) -> float:
-    """Longest time [s] a grain takes from its insertion to the floor of the empty box:
-    from rest at the band (``"top"``) or at ``drop_height`` above the surface
-    (``"surface"``; ``"fall"`` is faster still, its grains start moving down)."""
-    band, _ = box_geometry(scene)
-    return math.sqrt(2.0 * band * scene.width / scene.gravity)
-
-
 def feed_rate(scene: Scene) -> float:
     """Grains inserted per second: ``Scene.feed_rate``, or the default low rate of a
     quarter of a row of grains (``W / d``) per fall time over one grain length."""

@@ -89,7 +89,7 @@ class Params:
     relax_steps: jnp.ndarray  # int32, steps allowed after feeding
     quench_damping: jnp.ndarray  # factor on gamma_n, gamma_t once settled (1: none)
     quench_threshold: jnp.ndarray  # settled below this fraction of the peak kinetic energy
-    quench_steps: jnp.ndarray  # int32, settled this many steps after the feed ended (-1: never)
+    quench_steps: jnp.ndarray  # int32, settled this many steps after every grain landed (-1: never)
     local_damping: jnp.ndarray  # Cundall's alpha once settled (0: none)
 
 
@@ -139,6 +139,8 @@ class Feed:
     last_insert: jnp.ndarray  # int32, step of the last insertion (0 before the first)
     ke_reference: jnp.ndarray  # largest mean kinetic energy seen [kg w^2/s^2]
     feed_end_step: jnp.ndarray  # int32, step at which feeding finished (-1 before)
+    has_landed: jnp.ndarray  # (N,) bool, the slot's grain has touched something since inserted
+    landed_step: jnp.ndarray  # int32, first step fed with every grain landed (-1 before)
     settled: jnp.ndarray  # bool, fed, landed, kinetic energy below quench_threshold (the quench is on)
     settle_step: jnp.ndarray  # int32, step at which it was first settled (-1 before)
     relaxed: jnp.ndarray  # bool, fed, landed, kinetic energy below relax_threshold, static

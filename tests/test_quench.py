@@ -70,20 +70,28 @@ def test_quench_acts_only_after_settling_and_makes_the_pile_static():
 
 
 def test_quench_after_starts_the_quench_at_a_set_time_whatever_the_kinetic_energy():
-    """``quench_after``: the quench starts that long after the last grain's first
-    impact (the feed's end plus the fall from the insertion height) even though the
+    """``quench_after``: the quench starts that long after every grain has landed
+    (:attr:`Feed.landed_step`: fed, every grain touching something) even though the
     kinetic energy is still far above ``quench_threshold`` (a threshold no pile
     reaches here, 1e-9 of the peak)."""
     scene = SCENE.replace(quench_damping=QUENCH, quench_threshold=1e-9, relax_threshold=1e-10,
-                          max_relax_time=0.05, quench_after=0.005)
+                          max_relax_time=0.07, quench_after=0.005)
     runner = run(scene)
     feed, dt = runner.state.feed, float(runner.params.dt[0])
-    delay = (int(feed.settle_step[0]) - int(feed.feed_end_step[0])) * dt
+    landed, fed = int(feed.landed_step[0]), int(feed.feed_end_step[0])
     assert bool(feed.settled[0])
-    expect = 0.005 + math.sqrt(2 * scene.drop_height * scene.width / scene.gravity)
-    assert abs(delay - expect) <= dt
+    assert abs((int(feed.settle_step[0]) - landed) * dt - 0.005) <= dt
+    # the last grain is inserted with 0.1 w of room at least, 2 w above the surface,
+    # at most insert_speed downwards: it cannot touch anything before it has fallen 0.1 w
+    v0, g = scene.insert_speed / scene.width, scene.gravity / scene.width  # [w/s], [w/s^2]
+    fall = (-v0 + math.sqrt(v0**2 + 2 * g * 0.1)) / g
+    assert landed - fed >= fall / dt - 1, (landed, fed, fall / dt)
+    # fed faster than the grains fall: eight were still in the air when the feed ended and
+    # the last landed 0.048 s later, after the longest fall from the band (0.032 s)
+    assert (landed - fed) * dt > math.sqrt(2 * scene.drop_height * scene.width / scene.gravity)
     off = run(scene.replace(quench_after=0.0))
     assert not bool(off.state.feed.settled[0]) and int(off.state.feed.settle_step[0]) == -1
+    assert int(off.state.feed.landed_step[0]) == landed  # the landing does not depend on it
 
 
 def test_a_quench_the_step_cannot_integrate_is_refused_naming_the_field():

@@ -45,8 +45,9 @@ FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
 # seeds (benchmarks/cohesive_relaxation.py): relaxed 2 of 3 against 1 of 3, in 126,000-
 # 134,000 steps after the quench started against 285,000 (the one the contact quench
 # relaxes); S and z of the relaxed piles the same to three digits (README, Protocols).
-# quench_after counts from the feed's end plus the longest first fall: in a tall box
-# (300 rods at d = 10: 0.40 s) the trigger falls after the 0.4 s allowance.
+# quench_after counts from the first step at which every grain touches something (before,
+# from the feed's end plus the longest fall from the insertion band: 0.40 s in a tall box
+# of 300 rods at d = 10, which put the trigger after the 0.4 s allowance).
 COHESIVE_QUENCH = dict(quench_after=0.05, quench_local_damping=0.7)
 
 
