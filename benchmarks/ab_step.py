@@ -31,13 +31,22 @@ SCENES = {
 }
 
 
+def _model_module(jd):
+    """The package's model module, grouped (``protocol.model``) or flat (``model``, before
+    the package was grouped by data flow), so a baseline of either layout compares."""
+    try:
+        return importlib.import_module(jd.__name__ + ".protocol.model")
+    except ModuleNotFoundError:
+        return importlib.import_module(jd.__name__ + ".model")
+
+
 def runner_for(jd, kind, n, d, bond, warm):
     if kind == "pile":
         from packings import brick_packing
         pos, angle, width = brick_packing(n, d)
         scene = jd.Scene(aspect_ratio=d, n_grains=n, dtype="float64", bond_number=bond)
         top = float(pos[:, 1].max()) + d + 5.0
-        walls = importlib.import_module(jd.__name__ + ".model").box_walls(scene, top)
+        walls = _model_module(jd).box_walls(scene, top)
         sim = jd.prepare_configuration(scene, pos, angle, walls=walls, extent=max(top, width) + 2)
     else:
         sim = jd.prepare_deposition(jd.preset_scene("fast", aspect_ratio=d, n_grains=n,

@@ -19,7 +19,7 @@ second). Knobs change one thing at a time from the default (velocity Verlet,
 float32, dt = t_c / 20).
 
 Every setting runs alone, in its own process: batching settings that share a
-static model (``jaxdem.model.prepare_depositions``) gave no throughput gain for
+static model (``jaxdem.protocol.model.prepare_depositions``) gave no throughput gain for
 100-grain scenes on this CPU (four seeds as one batch ran at 0.93x, in an earlier
 try 1.15x, the particle-steps/s of one scene: noise level), a batch runs until
 its slowest member is done, and per-setting wall time is what the table reports.
@@ -138,10 +138,10 @@ def run_deposition(spec: dict) -> dict:
     import numpy as np
 
     import jaxdem as jd
-    from jaxdem.errors import SimulationError
-    from jaxdem.measure import measure
-    from jaxdem.packing import packing, samples_along
-    from jaxdem.runner import Runner, index
+    from jaxdem.engine.errors import SimulationError
+    from jaxdem.analysis.measure import measure
+    from jaxdem.analysis.packing import packing, samples_along
+    from jaxdem.run.runner import Runner, index
 
     scene = jd.Scene(**spec["scene"])
     ts = jd.time_step(scene)
@@ -211,8 +211,8 @@ def _largest_overlap_fn(model, params, grains, contacts):
     """Largest overlap [w] over grain pairs and walls, on a list rebuilt at the final positions."""
     import jax.numpy as jnp
 
-    from jaxdem.neighbors import build
-    from jaxdem.stress import forces_now
+    from jaxdem.engine.neighbors import build
+    from jaxdem.analysis.stress import forces_now
 
     fresh = build(model, params, grains, contacts.replace(overflow=jnp.array(False)))
     pair, wall = forces_now(model, params, grains, fresh)
@@ -241,7 +241,7 @@ GAS_FRACTIONS = (1.5, 2, 3, 5, 10, 20, 50, 100)
 
 def gas_contact_time(scene, speed_w: float) -> float:
     """Hertz duration of a head-on tip collision at relative speed ``2 speed`` [s]."""
-    from jaxdem.model import grain_constants
+    from jaxdem.protocol.model import grain_constants
 
     k = scene.k_n * math.sqrt(scene.width)
     _, _, reduced = grain_constants(scene)
@@ -256,9 +256,9 @@ def run_gas(spec: dict) -> dict:
     import numpy as np
 
     import jaxdem as jd
-    from jaxdem.errors import SimulationError
-    from jaxdem.forces import list_forces
-    from jaxdem.runner import Runner, index
+    from jaxdem.engine.errors import SimulationError
+    from jaxdem.engine.forces import list_forces
+    from jaxdem.run.runner import Runner, index
 
     n, box, speed = GAS["n"], GAS["box"], GAS["speed"]
     scene = jd.Scene(aspect_ratio=5.0, k_n=STIFFNESS[0.0], gamma_t=0.0, mu=0.0, dtype=spec["dtype"],

@@ -1,5 +1,5 @@
 """Peak memory and wall time of one gradient through a rollout, with and without
-``jax.checkpoint`` (jaxdem.differentiable.rollout).
+``jax.checkpoint`` (jaxdem.calibrate.rollout.rollout).
 
 The system: a loose random configuration of ``--grains`` rods settling under
 gravity in the box (the packing calibration's set-up, one seed), the gradient
@@ -47,8 +47,8 @@ def child(args) -> dict:
     import jax.numpy as jnp
 
     from jaxdem import calibrate as C
-    from jaxdem.differentiable import rollout
-    from jaxdem.model import box_walls, grain_constants, prepare_configuration
+    from jaxdem.calibrate.rollout import rollout
+    from jaxdem.protocol.model import box_walls, grain_constants, prepare_configuration
 
     scene = C.PACKING_SCENE.replace(bond_number=0.0, dtype=args.dtype)
     pos, ang, height = C.loose_configuration(scene, args.grains, 0.4, seed=0)
@@ -83,7 +83,7 @@ def child(args) -> dict:
         jax.block_until_ready(grad)
         times.append(time.perf_counter() - t0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    from jaxdem.differentiable import segment_length
+    from jaxdem.calibrate.rollout import segment_length
 
     return dict(steps=args.steps, checkpoint=args.checkpoint,
                 segment=segment_length(args.steps, ckpt, 20), grains=args.grains,

@@ -5,7 +5,7 @@ fast preset (which keeps the paper's contact at Bo_g > 0), the quench switched o
 0.05 s after the last grain's first impact, 0.8 s allowed for relaxation,
 walls cohesive or not. Each seed is one deposition (2-9 minutes on one core);
 the table gives the step it ended at, whether it relaxed (kinetic energy, net
-force without the dashpots, :func:`jaxdem.deposition.progress`), the largest net
+force without the dashpots, :func:`jaxdem.engine.deposition.progress`), the largest net
 force measured again from the final state, the packing's volume fraction, order
 ``S`` and coordination, and the wall time. ``--local-damping ALPHA`` sets Cundall's
 local damping of the quench (:attr:`jaxdem.Scene.quench_local_damping`; default: the
@@ -22,10 +22,10 @@ import time
 
 
 from jaxdem import Runner
-from jaxdem.measure import measure
-from jaxdem.model import prepare_deposition
+from jaxdem.analysis.measure import measure
+from jaxdem.protocol.model import prepare_deposition
 from jaxdem.protocol.presets import preset_scene
-from jaxdem.runner import index
+from jaxdem.run.runner import index
 
 
 def run(seed: int, wall_cohesion: bool, quench_after: float = 0.05, limit: float = 0.8,

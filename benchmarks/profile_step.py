@@ -27,16 +27,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import jaxdem as jd  # noqa: E402
-from jaxdem import deposition, forces, geometry, integrators, pairs  # noqa: E402
-from jaxdem.cohesion import cohesion_impulse, switch_impulse  # noqa: E402
-from jaxdem.contact import hertz_normal_force, tangential_force  # noqa: E402
-from jaxdem.neighbors import build  # noqa: E402
-from jaxdem.step import _checks, force_residual, make_batched_step, make_step  # noqa: E402
+from jaxdem.engine import deposition, forces, geometry, integrators, pairs  # noqa: E402
+from jaxdem.engine.cohesion import cohesion_impulse, switch_impulse  # noqa: E402
+from jaxdem.engine.contact import hertz_normal_force, tangential_force  # noqa: E402
+from jaxdem.engine.neighbors import build  # noqa: E402
+from jaxdem.engine.step import _checks, force_residual, make_batched_step, make_step  # noqa: E402
 
 
 def pile(n, d, bond):
     from packings import brick_packing
-    from jaxdem.model import box_walls
+    from jaxdem.protocol.model import box_walls
 
     pos, angle, width = brick_packing(n, d)
     scene = jd.Scene(aspect_ratio=d, n_grains=n, dtype="float64", bond_number=bond)

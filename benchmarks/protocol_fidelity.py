@@ -48,7 +48,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 from jaxdem.protocol.similarity import soften  # noqa: E402
-from jaxdem.scene import Scene  # noqa: E402
+from jaxdem.protocol.scene import Scene  # noqa: E402
 
 OUT = os.path.join(HERE, "results", "fidelity")
 POINTS = [(2.0, 0.0), (2.0, 1e4), (10.0, 0.0), (10.0, 1e4)]

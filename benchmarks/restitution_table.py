@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from jaxdem.protocol.restitution import restitution  # noqa: E402
 from jaxdem.protocol.similarity import soften  # noqa: E402
-from jaxdem.scene import Scene  # noqa: E402
+from jaxdem.protocol.scene import Scene  # noqa: E402
 
 SPEEDS = (0.5, 1.0, 3.0, 5.0)
 OBLIQUE_SPEEDS = (0.1, 1.0)

@@ -43,8 +43,8 @@ def run_one(n: int, d: float, steps: int, repeats: int, dtype: str = "float32",
     import jax.numpy as jnp
 
     import jaxdem as jd
-    from jaxdem.forces import system_forces
-    from jaxdem.model import box_walls
+    from jaxdem.engine.forces import system_forces
+    from jaxdem.protocol.model import box_walls
     from packings import brick_packing
 
     pos, angle, width = brick_packing(n, d)

@@ -39,10 +39,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxdem.measure import measure  # noqa: E402
-from jaxdem.model import prepare_deposition  # noqa: E402
-from jaxdem.runner import Runner  # noqa: E402
-from jaxdem.sweep import batch_simulation, grid_model, load_sweep, run_sweep  # noqa: E402
+from jaxdem.analysis.measure import measure  # noqa: E402
+from jaxdem.protocol.model import prepare_deposition  # noqa: E402
+from jaxdem.run.runner import Runner  # noqa: E402
+from jaxdem.run.sweep import batch_simulation, grid_model, load_sweep, run_sweep  # noqa: E402
 
 
 def timed(runner: Runner, steps: int, chunk: int):
@@ -61,7 +61,7 @@ def timed(runner: Runner, steps: int, chunk: int):
 def horizon(sweep, steps: int, chunk: int, alone: bool):
     """Fixed horizon: per point-step cost of each shape group as one batch (its
     own shapes) against its points alone, and of the whole grid as one batch."""
-    from jaxdem import sharding as sh
+    from jaxdem.run import sharding as sh
 
     model = grid_model(sweep.scenes)
     sim = batch_simulation(sweep.scenes, model)

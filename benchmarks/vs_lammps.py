@@ -21,7 +21,7 @@ compiled and run once before the timed block, LAMMPS's ``Loop time`` is used).
 The rods in each engine
 -----------------------
 jaxdem: one spherocylinder per rod (``jaxdem.prepare_configuration`` with the
-box walls of ``jaxdem.model.box_walls``), Hertz normal force ``k delta^1.5``
+box walls of ``jaxdem.protocol.model.box_walls``), Hertz normal force ``k delta^1.5``
 with viscous damping ``gamma_n m_eff v_n``, tangential spring ``kt_over_kn k
 sqrt(delta) xi`` with damping ``gamma_t m_eff v_t`` and a Coulomb cap ``mu``.
 
@@ -40,7 +40,7 @@ The target is the resting overlap ``delta_r`` (``--overlap``, a fraction of
 ``w``, default 1e-4) of one contact carrying a whole rod's weight ``m g``:
 
 - jaxdem: ``F = k_n delta^1.5`` for every contact, so
-  ``k_n = m g / delta_r^1.5`` (this is ``jaxdem.model.resting_overlap``).
+  ``k_n = m g / delta_r^1.5`` (this is ``jaxdem.protocol.model.resting_overlap``).
 - LAMMPS ``hertz``: ``F = k_L a delta`` with contact radius
   ``a = sqrt(R_eff delta)``; two disks of radius ``w/2`` have ``R_eff = w/4``,
   a disk on a flat wall ``R_eff = w/2``. Hence ``k_L = k_n / sqrt(1/4) = 2 k_n``
@@ -133,7 +133,7 @@ def disk_offsets(d: float) -> np.ndarray:
 
 def make_scene(n: int, d: float, dtype: str, overlap: float, zeta: float, top: float):
     import jaxdem as jd
-    from jaxdem.model import grain_constants
+    from jaxdem.protocol.model import grain_constants
 
     base = jd.Scene(aspect_ratio=d, n_grains=n, width=1.0, density=1.0, gravity=1.0,
                     dtype=dtype, box_width_factor=BOX, box_height=top, insert_speed=0.0)
@@ -147,7 +147,7 @@ def make_scene(n: int, d: float, dtype: str, overlap: float, zeta: float, top: f
 
 def mapping(scene, overlap: float) -> dict:
     """LAMMPS parameters giving the jaxdem scene's overlaps (see the module docstring)."""
-    from jaxdem.model import time_step
+    from jaxdem.protocol.model import time_step
 
     k = scene.k_n
     gamma_n = scene.gamma_n_over_gamma_t * scene.gamma_t
@@ -161,7 +161,7 @@ def mapping(scene, overlap: float) -> dict:
 
 # ---- jaxdem ---------------------------------------------------------------------------
 def kinetic_per_rod(runner, scene) -> float:
-    from jaxdem.model import grain_constants
+    from jaxdem.protocol.model import grain_constants
 
     mass, inertia, _ = grain_constants(scene)
     g = runner.state.grains
@@ -183,8 +183,8 @@ def timed_block(runner, steps: int) -> float:
 
 def run_jaxdem(n, d, steps, overlap, zeta, settle_falls, seed):
     import jaxdem as jd
-    from jaxdem.model import box_walls
-    from jaxdem.scene import ConfigError
+    from jaxdem.protocol.model import box_walls
+    from jaxdem.protocol.scene import ConfigError
 
     pos, angle, width = lattice(n, d, seed)
     top = float(pos[:, 1].max()) + 0.5 * d

@@ -6,20 +6,21 @@ from . import xla_options
 
 xla_options.apply()  # before anything starts a backend
 
-from . import checkpoint
-from .errors import CapacityError, SimulationError
-from .io import read_result, read_scene, write_result, write_run
-from .janssen import JanssenFit, fit_janssen
-from .measure import make_measure, measure
-from .orientation import order_parameter, orientation_histogram
-from .packing import Packing, packing
-from .stress import contact_counts, grain_stress, load_balance, mean_stress, pressure_profile, principal_direction
-from .model import (Simulation, Wall, prepare_configuration, prepare_deposition,
-                    prepare_depositions, time_step)
+from .run import checkpoint
+from .engine.errors import CapacityError, SimulationError
+from .io.results import read_result, read_scene, write_result, write_run
+from .analysis.janssen import JanssenFit, fit_janssen
+from .analysis.measure import make_measure, measure
+from .analysis.orientation import order_parameter, orientation_histogram
+from .analysis.packing import Packing, packing
+from .analysis.stress import (contact_counts, grain_stress, load_balance, mean_stress,
+                              pressure_profile, principal_direction)
+from .protocol.model import (Simulation, Wall, prepare_configuration, prepare_deposition,
+                             prepare_depositions, time_step)
 from .protocol.presets import preset_scene, projection
 from .protocol.similarity import largest_softening, soften
-from .runner import Runner
-from .scene import ConfigError, Scene
+from .run.runner import Runner
+from .protocol.scene import ConfigError, Scene
 
 __all__ = [
     "CapacityError", "ConfigError", "JanssenFit", "Packing", "Runner", "Scene", "Simulation",

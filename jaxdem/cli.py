@@ -1,15 +1,15 @@
 """The ``jaxdem`` command line: ``deposit``, ``plot``, ``sweep``, ``calibrate``.
 
 ``jaxdem deposit --aspect D --bond BO --particles N --seed S --out FILE`` runs one
-deposition and writes FILE (HDF5, SPEC 5). Every :class:`~jaxdem.scene.Scene`
+deposition and writes FILE (HDF5, SPEC 5). Every :class:`~jaxdem.protocol.scene.Scene`
 field has an option (``--k-n``, ``--mu``, ``--dtype``, ...), ``--config
 scene.toml`` reads a scene (options override it), ``--resume`` continues from
 the checkpoint ``FILE.ckpt``. Bad input is refused before anything is compiled:
 one line on stderr naming the field, exit status 2, nothing written. That
-includes an output that cannot be written (:mod:`jaxdem.outputs`: a file is
+includes an output that cannot be written (:mod:`jaxdem.io.outputs`: a file is
 created and removed where each output goes) and an input file that is not a
-jaxdem result or checkpoint (:func:`jaxdem.io.check_result_file`,
-:func:`jaxdem.checkpoint.read_archive`). If the result cannot be written at the
+jaxdem result or checkpoint (:func:`jaxdem.io.results.check_result_file`,
+:func:`jaxdem.run.checkpoint.read_archive`). If the result cannot be written at the
 end anyway, the final state is kept in ``FILE.ckpt`` and ``--resume`` writes
 the result from it without stepping.
 
@@ -28,10 +28,10 @@ import os
 import re
 import sys
 
-from . import outputs
+from .io import outputs
 from .deposit_command import _after_result, _duration, _interrupted, deposit  # noqa: F401
-from .outputs import check_output_dir, check_output_file  # noqa: F401 (part of this API)
-from .scene import ConfigError, Scene, coerce_fields
+from .io.outputs import check_output_dir, check_output_file  # noqa: F401 (part of this API)
+from .protocol.scene import ConfigError, Scene, coerce_fields
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,8 +39,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ALIASES = {"aspect_ratio": "--aspect", "bond_number": "--bond", "n_grains": "--particles"}
-DISPATCHED = {"sweep": "jaxdem.sweep", "calibrate": "jaxdem.calibrate",
-              "export": "jaxdem.export", "report": "jaxdem.report"}
+DISPATCHED = {"sweep": "jaxdem.run.sweep_command", "calibrate": "jaxdem.calibrate",
+              "export": "jaxdem.io.export", "report": "jaxdem.report"}
 
 
 class UsageError(Exception):
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="skip the measurements (the result has no measure group)")
     dep.add_argument("--frames", type=int, default=0, metavar="K",
                      help="keep K snapshots evenly spaced in simulated time, the last the "
-                          "final state, in the result's frames group (jaxdem.frames)")
+                          "final state, in the result's frames group (jaxdem.io.frames)")
     _add_scene_options(dep)
 
     plot = sub.add_parser("plot", help="draw the paper's figures from a result file")
@@ -179,7 +179,7 @@ def _optional_module(name: str):
 
 
 def plot(args) -> int:
-    from . import io
+    from .io import results as io
 
     io.check_result_file(args.file)
     if args.movie:

@@ -16,9 +16,9 @@ import sys
 import time
 import types
 
-from . import outputs
-from .outputs import check_output_file
-from .scene import ConfigError
+from .io import outputs
+from .io.outputs import check_output_file
+from .protocol.scene import ConfigError
 
 
 class _Terminated(BaseException):
@@ -80,8 +80,8 @@ def check_deposit(args):
     from .cli import scene_from_args
 
     scene = scene_from_args(args)
-    from . import checkpoint
-    from .model import box_geometry, check_precision, check_quench
+    from .run import checkpoint
+    from .protocol.model import box_geometry, check_precision, check_quench
 
     ckpt_path = checkpoint.checkpoint_path(args.out)
     check_output_file(args.out, "out")
@@ -97,10 +97,10 @@ def check_deposit(args):
         checkpoint.verify(ckpt_path)
     check_precision(scene, box_geometry(scene)[1])
     check_quench(scene)
-    measure = None if args.no_measure else _optional_module("jaxdem.measure")
+    measure = None if args.no_measure else _optional_module("jaxdem.analysis.measure")
     if measure is None and not args.no_measure:
-        print("jaxdem deposit: warning: jaxdem.measure is not available; the result will have "
-              "no measure group", file=sys.stderr)
+        print("jaxdem deposit: warning: jaxdem.analysis.measure is not available; "
+              "the result will have no measure group", file=sys.stderr)
     return scene, ckpt_path, snapshot, measure
 
 
@@ -124,10 +124,11 @@ def deposit(args) -> int:
     # ---- inputs are valid: from here on jax compiles and runs ----
     import numpy as np
 
-    from . import checkpoint, io
-    from .errors import CapacityError, SimulationError
-    from .model import prepare_deposition, time_step
-    from .runner import Runner, progress_bar
+    from .run import checkpoint
+    from .io import results as io
+    from .engine.errors import CapacityError, SimulationError
+    from .protocol.model import prepare_deposition, time_step
+    from .run.runner import Runner, progress_bar
 
     ts = time_step(scene)
     if not args.resume:
@@ -138,7 +139,7 @@ def deposit(args) -> int:
               f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores", flush=True)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
-    recorder = None  # the run's frames (jaxdem.frames), set below
+    recorder = None  # the run's frames (jaxdem.io.frames), set below
     save = lambda runner, path=ckpt_path: checkpoint.save(  # noqa: E731
         path, runner, scene, frames=recorder)
     options = dict(chunk_steps=scene.chunk_steps, progress=record,
@@ -154,7 +155,7 @@ def deposit(args) -> int:
     else:
         runner = Runner.from_simulation(prepare_deposition(scene), **options)
         if args.frames:
-            from .frames import Recorder
+            from .io.frames import Recorder
 
             runner.frames = Recorder.for_run(runner, args.frames, [scene.width])
     recorder = runner.frames
@@ -238,7 +239,7 @@ def _interrupted(save, boundary, ckpt_path: str) -> int:
 def _after_result(args, save, runner, ckpt_path: str, snapshot) -> int:
     """With the result written: keep or remove the checkpoint, draw the snapshot.
     1 (with a line on stderr) if either failed, else 0."""
-    from . import checkpoint
+    from .run import checkpoint
 
     status = 0
     if args.keep_checkpoint:

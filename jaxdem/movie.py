@@ -1,6 +1,6 @@
 """``jaxdem plot RESULT.h5 --movie OUT.mp4|OUT.gif``: the deposition as it happens.
 
-One movie frame per frame of the result (:mod:`jaxdem.frames`; a result
+One movie frame per frame of the result (:mod:`jaxdem.io.frames`; a result
 without frames gives its final state as a one-frame movie): grains drawn as
 stadia, coloured by orientation (``theta`` mod pi, cyclic colour map) or by
 grain pressure ``tr sigma_i`` [N/m], the box walls in grey, and the simulated
@@ -21,7 +21,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 
-from .scene import ConfigError
+from .protocol.scene import ConfigError
 
 SUFFIXES = (".mp4", ".gif")
 DPI = 100
@@ -87,8 +87,8 @@ def write_movie(result_path: str, out: str, color: str = "orientation", point: i
                 fps: float = 10.0, size=(800, 600)) -> int:
     """Draw ``point``'s frames of the result into ``out`` (.mp4 or .gif); returns the
     number of movie frames."""
-    from .export import scene_view
-    from .io import atomic_path, open_result
+    from .io.export import scene_view
+    from .io.results import atomic_path, open_result
 
     view = scene_view(open_result(result_path), point)
     frames = view["frames"]
@@ -121,7 +121,7 @@ def check(args) -> tuple:
     """Checks of ``plot --movie`` that need no work; (size,). ConfigError names the option."""
     import h5py
 
-    from .outputs import check_output_file
+    from .io.outputs import check_output_file
 
     suffix = os.path.splitext(args.movie)[1].lower()
     if suffix not in SUFFIXES:
@@ -149,7 +149,7 @@ def main_movie(args) -> int:
     """``jaxdem plot FILE --movie OUT``: 0 written, 1 the write failed (ConfigError: 2)."""
     import sys
 
-    from .outputs import reason
+    from .io.outputs import reason
 
     (size,) = check(args)
     try:

@@ -1,6 +1,6 @@
 """Force chains and the Janssen profile per aspect ratio, from a result file.
 
-- ``fig6_force_chains.png`` (needs frames, :mod:`jaxdem.frames`: the last frame of
+- ``fig6_force_chains.png`` (needs frames, :mod:`jaxdem.io.frames`: the last frame of
   each point carries its contacts): every contact drawn as segments from its
   contact point to the centres of the grains it joins (one segment for a wall
   contact), line width proportional to the normal force (one scale per panel,
@@ -68,8 +68,8 @@ def draw_chains(ax, frame: dict, half_length: float, box_width: float, force_sca
 
 
 def _last_frames(path_h5: str) -> tuple:
-    from .frames import scene_frames
-    from .io import open_result
+    from .io.frames import scene_frames
+    from .io.results import open_result
 
     data = open_result(path_h5)
     rows = range(np.asarray(data["aspect"]).reshape(-1).shape[0])
@@ -124,8 +124,7 @@ def fig_force_chains(path_h5: str, out_dir: str):
 
 def fig_janssen(data: dict, out_dir: str) -> str:
     """``fig7_janssen.png``: pressure against depth with the Janssen fit, one panel per d."""
-    from .plot import (_bond_text, _order, _panels_by_aspect, _save, depth_axes,
-                       profile_with_fit)
+    from .plot import _bond_text, _order, _panels_by_aspect, _save, depth_axes, profile_with_fit
 
     m, aspect, bond = data["measure"], data["aspect"], data["bond"]
     x = np.asarray(m["pressure_depth"])

@@ -64,12 +64,12 @@ class Point(NamedTuple):
 
 
 def read(path: str) -> dict:
-    """The datasets the findings need, keyed as :func:`jaxdem.io.open_result` keys them
-    (frames are not read); a :class:`jaxdem.io.ResultFileError` line naming ``path`` when
+    """The datasets the findings need, keyed as :func:`jaxdem.io.results.open_result` keys them
+    (frames are not read); a :class:`jaxdem.io.results.ResultFileError` line naming ``path`` when
     the file is not a readable result or has no measurements."""
     import h5py
 
-    from .io import ResultFileError, check_result_file
+    from .io.results import ResultFileError, check_result_file
 
     check_result_file(path)
     try:
@@ -330,7 +330,7 @@ FINDINGS = (lambda p: finding_phi(p, True), lambda p: finding_phi(p, False), fin
 
 
 def findings(data: dict) -> list:
-    """The six :class:`Finding` of a result dict (:func:`read`, :func:`jaxdem.io.open_result`)."""
+    """The six :class:`Finding` of a result dict (:func:`read`, :func:`jaxdem.io.results.open_result`)."""
     points = grid_points(data)
     return [Finding(k + 1, STATEMENTS[k], *judge(points)) for k, judge in enumerate(FINDINGS)]
 
@@ -368,9 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list | None = None) -> int:
     """``jaxdem report``; 0 when it ran (any verdicts), 1 the JSON write failed, 2 bad input."""
     from .cli import UsageError
-    from .io import atomic_path
-    from .outputs import check_output_file, reason
-    from .scene import ConfigError
+    from .io.results import atomic_path
+    from .io.outputs import check_output_file, reason
+    from .protocol.scene import ConfigError
 
     try:
         args = build_parser().parse_args(argv)  # None: sys.argv[1:]

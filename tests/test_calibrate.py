@@ -1,4 +1,4 @@
-"""Differentiable calibration (jaxdem.calibrate, jaxdem.differentiable).
+"""Differentiable calibration (jaxdem.calibrate, jaxdem.calibrate.rollout).
 
 Gradients of the restitution and sliding losses match central finite
 differences; both fits converge from a factor 3 away; gradients stay finite
@@ -22,9 +22,8 @@ import numpy as np
 import pytest
 
 from jaxdem import calibrate as C
-from jaxdem.differentiable import (StaleNeighborListError, required_skin, rollout,
-                                   segment_length)
-from jaxdem.model import Wall, prepare_configuration
+from jaxdem.calibrate.rollout import StaleNeighborListError, required_skin, rollout, segment_length
+from jaxdem.protocol.model import Wall, prepare_configuration
 
 FD_STEP = 1e-4  # in log(parameter); float64
 FD_TOLERANCE = 0.01

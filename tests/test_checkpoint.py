@@ -1,4 +1,4 @@
-"""Checkpoints (jaxdem.checkpoint): exact round trip, configuration check, atomic save,
+"""Checkpoints (jaxdem.run.checkpoint): exact round trip, configuration check, atomic save,
 and a SIGKILLed run resumed from its checkpoint matching an uninterrupted run bit for bit.
 """
 
@@ -13,10 +13,11 @@ import jax
 import numpy as np
 import pytest
 
-from jaxdem import checkpoint, io
-from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner
-from jaxdem.scene import ConfigError, Scene
+from jaxdem.run import checkpoint
+from jaxdem.io import results as io
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import ConfigError, Scene
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = Scene(n_grains=8, aspect_ratio=2.0, insertion="surface", drop_height=2.0, feed_rate=3000.0,

@@ -10,12 +10,14 @@ import jax
 import jax.monitoring
 import pytest
 
-from jaxdem import checkpoint, cli, io
-from jaxdem import model as model_module
-from jaxdem.model import prepare_deposition
+from jaxdem.run import checkpoint
+from jaxdem import cli
+from jaxdem.io import results as io
+from jaxdem.protocol import model as model_module
+from jaxdem.protocol.model import prepare_deposition
 from jaxdem.protocol.presets import preset_scene
-from jaxdem.runner import Runner
-from jaxdem.scene import ConfigError, Scene
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import ConfigError, Scene
 
 TINY_ARGS = ["--aspect", "2", "--bond", "0", "--particles", "8", "--seed", "3",
              "--insertion", "surface", "--drop-height", "2", "--feed-rate", "3000", "--k-n", "100",
@@ -125,7 +127,7 @@ def test_plot_checks_and_dispatches_lazily(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.parametrize("command", ["sweep", "calibrate"])
 def test_sweep_and_calibrate_dispatch_or_explain(command, capsys, monkeypatch):
-    name = f"jaxdem.{command}"
+    name = cli.DISPATCHED[command]
     monkeypatch.setitem(sys.modules, name, None)  # not installed
     assert cli.main([command, "a.toml"]) == 2
     err = capsys.readouterr().err.strip()
@@ -170,7 +172,7 @@ def test_deposit_end_to_end_with_config_overrides_and_snapshot(tmp_path, capsys)
     result = io.read_result(str(out))
     assert result["scene"] == TINY  # --seed and --mu override the file
     assert int(result["steps"][0]) > 0
-    have_measure = cli._optional_module("jaxdem.measure") is not None
+    have_measure = cli._optional_module("jaxdem.analysis.measure") is not None
     assert ("measure/packing_fraction" in result) == have_measure
     assert not (tmp_path / "r.h5.ckpt").exists()  # removed once the result is written
     assert (tmp_path / "snap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -180,7 +182,7 @@ def test_deposit_end_to_end_with_config_overrides_and_snapshot(tmp_path, capsys)
 def test_output_into_a_new_directory(tmp_path):
     """``--out results/run.h5`` in a fresh checkout: accepted, nothing created while
     checking, the directory made by the writer; a deeper missing path is refused."""
-    from jaxdem.io import atomic_path
+    from jaxdem.io.results import atomic_path
 
     target = tmp_path / "results" / "run.h5"
     cli.check_output_file(str(target), "out")

@@ -1,4 +1,4 @@
-"""The cohesion switch (:mod:`jaxdem.cohesion`) must not drive a vibrating contact.
+"""The cohesion switch (:mod:`jaxdem.engine.cohesion`) must not drive a vibrating contact.
 
 Two rods lying end on end over half a width (``cohesion_sharing = "contact"``:
 two live slots of one lobe, whose weights change with the configuration) are
@@ -30,12 +30,12 @@ import numpy as np
 import pytest
 
 from jaxdem import Runner, Scene, prepare_configuration
-from jaxdem.forces import list_forces
-from jaxdem.geometry import Body, pair_weights, slot_geometry
-from jaxdem.model import prepare_deposition
-from jaxdem.neighbors import all_bodies
-from jaxdem.runner import index
-from jaxdem.sweep import load_sweep
+from jaxdem.engine.forces import list_forces
+from jaxdem.engine.geometry import Body, pair_weights, slot_geometry
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.engine.neighbors import all_bodies
+from jaxdem.run.runner import index
+from jaxdem.run.sweep import load_sweep
 
 SCENE = Scene(dtype="float64", aspect_ratio=3.0, bond_number=1e3, cohesion_sharing="contact",
               gamma_t=1e3)

@@ -5,7 +5,7 @@
   each contact one record, seen by both bodies).
 - Energy of undamped, frictionless impacts on a cohesive floor and on a cohesive
   rod: the cohesive pair force derives from a potential and the crossing of its
-  ramp within a step is made up by an impulse (:mod:`jaxdem.cohesion`), so the
+  ramp within a step is made up by an impulse (:mod:`jaxdem.engine.cohesion`), so the
   energy error per event falls with ``dt`` (measured, 50 events each, Bo_g = 1e4,
   impact 1 m/s, ``cohesion_sharing = "contact"``)::
 
@@ -28,9 +28,9 @@ import numpy as np
 import pytest
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem.forces import list_forces, system_forces
-from jaxdem.model import dynamic_overlap, grain_constants, prepare_deposition
-from jaxdem.runner import index
+from jaxdem.engine.forces import list_forces, system_forces
+from jaxdem.protocol.model import dynamic_overlap, grain_constants, prepare_deposition
+from jaxdem.run.runner import index
 
 BASE = Scene(dtype="float64", aspect_ratio=3.0)
 W = BASE.width

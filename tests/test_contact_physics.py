@@ -17,8 +17,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem.model import grain_constants
-from jaxdem.runner import index
+from jaxdem.protocol.model import grain_constants
+from jaxdem.run.runner import index
 
 CHUNK = 500
 BASE = Scene(dtype="float64", aspect_ratio=3.0)  # paper's constants, mu = 0.5
@@ -490,8 +490,8 @@ def gas(scene, n=50, box=30.0, v_si=0.5, walls=True, seed=3, half_lengths=None):
 
 def energy(sim_model, params, state):
     """Kinetic plus Hertz energy ``(2/5) k delta^2.5`` per touching slot (weighted)."""
-    from jaxdem.forces import contact_forces
-    from jaxdem.geometry import pair_weights  # noqa: F401  (weights enter via the forces)
+    from jaxdem.engine.forces import contact_forces
+    from jaxdem.engine.geometry import pair_weights  # noqa: F401  (weights enter via the forces)
     pair, wall = contact_forces(sim_model, params, state.grains, state.contacts)
     e = kinetic(state.grains)
     for c, half in ((pair, 1.0), (wall, 1.0)):  # half list: each pair once

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem.forces import contact_forces
-from jaxdem.model import prepare_deposition, prepare_depositions
-from jaxdem.runner import Runner, index
-from jaxdem.step import TRACES
+from jaxdem.engine.forces import contact_forces
+from jaxdem.protocol.model import prepare_deposition, prepare_depositions
+from jaxdem.run.runner import Runner, index
+from jaxdem.engine.step import TRACES
 
 # Softened stiffness (dt follows the contact time) and stronger damping keep
 # these depositions to seconds; the protocol is the paper's otherwise.

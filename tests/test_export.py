@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import viewer_data
-from jaxdem import export
+from jaxdem.io import export
 
 A = viewer_data.SCENE.half_length  # 1.0 w for d = 3
 R = 0.5

@@ -1,15 +1,16 @@
-"""Frames of a run (jaxdem.frames): evenly spaced, the last one the final state, the
+"""Frames of a run (jaxdem.io.frames): evenly spaced, the last one the final state, the
 same after an interrupted and resumed run, kept by sweeps, refused when they differ."""
 
 import h5py
 import numpy as np
 import pytest
 
-from jaxdem import cli, frames, io
-from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner
-from jaxdem.scene import Scene
-from jaxdem.sweep import load_sweep, run_sweep
+from jaxdem import cli
+from jaxdem.io import frames, results as io
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import Scene
+from jaxdem.run.sweep import load_sweep, run_sweep
 
 TINY = Scene(n_grains=8, aspect_ratio=2.0, insertion="surface", drop_height=2.0, feed_rate=3000.0,
              k_n=1e2, max_relax_time=0.002, chunk_steps=200, seed=3)

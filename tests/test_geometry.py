@@ -1,9 +1,9 @@
-"""Contact geometry of two spherocylinders (jaxdem.geometry), float64.
+"""Contact geometry of two spherocylinders (jaxdem.engine.geometry), float64.
 
 Every expected number is derived by hand from the configuration: rods have
 core half-length ``a`` and radius ``R = 1/2`` (lengths in widths), so two
 rods touch when their cores are 1 apart and the overlap is ``1 - distance``.
-Forces are the engine's own (``jaxdem.forces.system_forces``) with friction
+Forces are the engine's own (``jaxdem.engine.forces.system_forces``) with friction
 and damping off, so a slot carries exactly ``k_n delta^1.5 * weight``.
 """
 
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from jaxdem import Scene, prepare_configuration
-from jaxdem.forces import system_forces
-from jaxdem import geometry
-from jaxdem.geometry import Body
-from jaxdem.model import dtype_of
+from jaxdem.engine.forces import system_forces
+from jaxdem.engine import geometry
+from jaxdem.engine.geometry import Body
+from jaxdem.protocol.model import dtype_of
 
 SCENE = Scene(dtype="float64", mu=0.0, gamma_t=0.0, aspect_ratio=3.0)  # a = 1, R = 1/2
 K_N = SCENE.k_n * math.sqrt(SCENE.width)  # internal Hertz stiffness

@@ -11,10 +11,10 @@ import math
 import pytest
 
 import jaxdem as jd
-from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner
-from jaxdem.scales import box_geometry, release_height
-from jaxdem.scene import ConfigError
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scales import box_geometry, release_height
+from jaxdem.protocol.scene import ConfigError
 
 BASE = dict(aspect_ratio=2.0, n_grains=1, insert_speed=0.0, box_height=60.0, drop_height=3.0,
             dtype="float64", chunk_steps=500, max_relax_time=1.0, k_n=50.0, gamma_t=30.0)

@@ -1,4 +1,4 @@
-"""Time integrators (jaxdem.integrators): the Gear predictor-corrector passes the
+"""Time integrators (jaxdem.engine.integrators): the Gear predictor-corrector passes the
 same physics tests as velocity Verlet, and both reach their order of accuracy on
 a smooth problem against scipy's solve_ivp (float64)."""
 
@@ -9,7 +9,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem.runner import index
+from jaxdem.run.runner import index
 
 import test_contact_physics as phys  # shared helpers (same directory)
 

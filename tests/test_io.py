@@ -1,8 +1,8 @@
-"""Result files (jaxdem.io): SPEC 5 layout, round trip of the configuration, atomicity.
+"""Result files (jaxdem.io.results): SPEC 5 layout, round trip of the configuration, atomicity.
 
 The deposition is the smallest that exercises the whole path (8 rods, d = 2,
 a few chunks); the measurement dict is a stub with the SPEC 5 shapes, so this
-file does not depend on jaxdem.measure (the CLI test runs the real one).
+file does not depend on jaxdem.analysis.measure (the CLI test runs the real one).
 """
 
 import os
@@ -11,10 +11,10 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxdem import io
-from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner
-from jaxdem.scene import Scene
+from jaxdem.io import results as io
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import Scene
 
 TINY = Scene(n_grains=8, aspect_ratio=2.0, bond_number=0.0, insertion="surface", drop_height=2.0,
              feed_rate=3000.0, k_n=1e2, max_relax_time=0.002, chunk_steps=200, seed=3)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import curve_fit
 
-from jaxdem.janssen import fit_janssen as _fit_eager, janssen
+from jaxdem.analysis.janssen import fit_janssen as _fit_eager, janssen
 
 fit_janssen = jax.jit(_fit_eager)
 

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem.model import grain_constants, prepare_deposition
-from jaxdem.runner import index
-from jaxdem.scene import ConfigError
-from jaxdem.step import make_step
+from jaxdem.protocol.model import grain_constants, prepare_deposition
+from jaxdem.run.runner import index
+from jaxdem.protocol.scene import ConfigError
+from jaxdem.engine.step import make_step
 
 ALPHA = 0.3
 SCENE = Scene(dtype="float64", aspect_ratio=3.0, gamma_t=0.0, mu=0.0,

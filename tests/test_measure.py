@@ -4,10 +4,10 @@ import jax
 import numpy as np
 import pytest
 
-from jaxdem.measure import BINS, measure
-from jaxdem.model import box_walls, prepare_configuration
-from jaxdem.runner import batched, index, stack
-from jaxdem.scene import Scene
+from jaxdem.analysis.measure import BINS, measure
+from jaxdem.protocol.model import box_walls, prepare_configuration
+from jaxdem.run.runner import batched, index, stack
+from jaxdem.protocol.scene import Scene
 
 SPEC_KEYS = ("packing_fraction", "density_profile", "density_depth", "orientation_hist",
              "orientation_bins", "order", "principal_hist", "pressure_profile",

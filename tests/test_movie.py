@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 import viewer_data
-from jaxdem import cli, frames, io, plot_forces
-from jaxdem.model import Wall, prepare_configuration
-from jaxdem.runner import Runner
-from jaxdem.scene import Scene
-from jaxdem.shapes import stadium_area
+from jaxdem import cli, plot_forces
+from jaxdem.io import frames, results as io
+from jaxdem.protocol.model import Wall, prepare_configuration
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import Scene
+from jaxdem.protocol.shapes import stadium_area
 
 
 @pytest.mark.parametrize("suffix, size", [(".mp4", (320, 240)), (".gif", (256, 192))])

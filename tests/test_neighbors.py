@@ -1,4 +1,4 @@
-"""Neighbour lists (jaxdem.neighbors) against all-pairs search, the overflow and
+"""Neighbour lists (jaxdem.engine.neighbors) against all-pairs search, the overflow and
 re-allocation path, and the rebuild branch of the batched step (float64)."""
 
 import math
@@ -9,11 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
-from jaxdem import forces, geometry, neighbors
-from jaxdem.geometry import Body
-from jaxdem.neighbors import grain_bodies, wall_bodies
-from jaxdem.runner import index, stack
-from jaxdem.step import make_batched_step
+from jaxdem.engine import forces, geometry, neighbors
+from jaxdem.engine.geometry import Body
+from jaxdem.engine.neighbors import grain_bodies, wall_bodies
+from jaxdem.run.runner import index, stack
+from jaxdem.engine.step import make_batched_step
 
 SKIN = 0.5
 SCENE = Scene(dtype="float64", aspect_ratio=3.0, skin=SKIN)
@@ -115,7 +115,7 @@ def all_pairs_forces(model, params, grains):
     n, nw = model.n_slots, model.n_walls
     big = model.with_capacity(capacity=n - 1 + nw)
     rows = [[j for j in range(i + 1, n + nw)] + [n + nw] * i for i in range(n)]
-    from jaxdem.neighbors import empty_contacts, mirror_table
+    from jaxdem.engine.neighbors import empty_contacts, mirror_table
     nbr = jnp.asarray(rows, jnp.int32)
     c = empty_contacts(big, grains.position.dtype).replace(neighbors=nbr,
                                                            mirror=mirror_table(big, nbr)[0])
@@ -154,7 +154,7 @@ def test_first_list_cut_to_size_equals_a_build_at_that_size():
     """prepare_configuration measures the list with one build and cuts it to the
     measured size on the host (no second compilation): every array of it equals a
     build at that size, bit for bit, and a cut that would drop neighbours is refused."""
-    from jaxdem.model import _initial_state, default_capacity
+    from jaxdem.protocol.model import _initial_state, default_capacity
     for seed in (0, 1):
         sim = make(seed=seed)
         m, g = sim.model, sim.state.grains
@@ -200,7 +200,7 @@ def test_overflow_is_detected_reallocated_and_rerun():
     # after re-allocation the list again equals the brute-force pairs, and the forces
     # equal the all-pairs forces
     model, params = r.model, index(r.params, 0)
-    from jaxdem.neighbors import build
+    from jaxdem.engine.neighbors import build
     fresh = jax.jit(build, static_argnums=0)(model, params, a.grains, a.contacts)
     assert not bool(fresh.overflow)
     assert listed_pairs(model, fresh) == brute_pairs(model, params, a.grains)
@@ -252,7 +252,7 @@ def test_springs_follow_the_neighbour_across_a_rebuild():
         live = np.flatnonzero(nbr[i] < empty)
         rev_n[i, live], rev_s[i, live] = nbr[i, live[::-1]], springs[i, live[::-1]]
     shuffled = c.replace(neighbors=jnp.asarray(rev_n), pair_spring=jnp.asarray(rev_s))
-    from jaxdem.neighbors import build
+    from jaxdem.engine.neighbors import build
     fresh = jax.jit(build, static_argnums=0)(model, params, state.grains, shuffled)
 
     def by_pair(contacts):
@@ -308,7 +308,7 @@ def test_batched_rebuild_is_a_real_cond_not_a_select():
 
 
 def test_needs_rebuild_when_an_end_moves_half_the_skin():
-    from jaxdem.neighbors import needs_rebuild
+    from jaxdem.engine.neighbors import needs_rebuild
     sim = make(capacity=64)
     g, c = sim.state.grains, sim.state.contacts
     assert not bool(needs_rebuild(g, c, SKIN))

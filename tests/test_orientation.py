@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from jaxdem import orientation
+from jaxdem.analysis import orientation
 
 angle_bins, wrap_angle = orientation.angle_bins, orientation.wrap_angle
 order_parameter = jax.jit(orientation.order_parameter)

@@ -23,8 +23,9 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxdem import checkpoint, io, outputs
-from jaxdem.scene import ConfigError
+from jaxdem.run import checkpoint
+from jaxdem.io import outputs, results as io
+from jaxdem.protocol.scene import ConfigError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.join(ROOT, ".pytest_cache", "jax")
@@ -59,14 +60,14 @@ jax.monitoring.register_event_duration_secs_listener(
     lambda event, duration, **kw: compiles.append(event)
     if event.startswith("/jax/core/compile") else None)
 if os.environ.get("FAIL_WRITE"):
-    from jaxdem import io
+    from jaxdem.io import results as io
 
     def full(path, **kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
 
     io.write_result = full
 if os.environ.get("NO_STEPPING"):
-    from jaxdem import runner
+    from jaxdem.run import runner
 
     def refuse(self, length):
         raise AssertionError("a chunk was integrated")
@@ -247,7 +248,7 @@ def test_deposit_resume_refuses_a_checkpoint_that_is_not_ours(work, kind):
 
 @pytest.mark.parametrize("kind", list(ARCHIVE_KINDS))
 def test_sweep_resume_refuses_a_parts_file_that_is_not_ours(work, kind):
-    from jaxdem.sweep import PARTS_FORMAT
+    from jaxdem.run.sweep import PARTS_FORMAT
 
     _bad_archive(work / "s.h5.parts.npz", kind, PARTS_FORMAT)
     code, err, compiles, _ = jaxdem(work, "sweep", "s.toml", "--out", "s.h5", "--resume")

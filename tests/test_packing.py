@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem.packing import (covered_areas, grain_length, packing, samples_along,
-                            surface_height)
-from jaxdem.shapes import contains_point
-from jaxdem.state import Grains
+from jaxdem.analysis.packing import (covered_areas, grain_length, packing, samples_along,
+                                     surface_height)
+from jaxdem.protocol.shapes import contains_point
+from jaxdem.engine.state import Grains
 
 
 def make_grains(position, angle, half_length, n_slots=None, radius=0.5, dtype=np.float32):

@@ -1,4 +1,4 @@
-"""The flat pair list of the step (jaxdem.pairs): exactly the occupied list entries,
+"""The flat pair list of the step (jaxdem.engine.pairs): exactly the occupied list entries,
 the same forces as the whole list, re-allocated on overflow, and recomputed for a
 checkpoint written before it existed."""
 
@@ -15,11 +15,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from test_checkpoint import TINY  # noqa: E402
 from test_neighbors import make  # noqa: E402
 
-from jaxdem import checkpoint, pairs  # noqa: E402
-from jaxdem.forces import system_forces  # noqa: E402
-from jaxdem.model import prepare_deposition  # noqa: E402
-from jaxdem.neighbors import empty_contacts  # noqa: E402
-from jaxdem.runner import Runner, index  # noqa: E402
+from jaxdem.run import checkpoint  # noqa: E402
+from jaxdem.engine import pairs
+from jaxdem.engine.forces import system_forces  # noqa: E402
+from jaxdem.protocol.model import prepare_deposition  # noqa: E402
+from jaxdem.engine.neighbors import empty_contacts  # noqa: E402
+from jaxdem.run.runner import Runner, index  # noqa: E402
 
 STEPS = 40
 # grains dropped from just above the pile: list entries from about step 2,500

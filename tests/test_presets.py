@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from jaxdem import cli
-from jaxdem.model import prepare_deposition
+from jaxdem.protocol.model import prepare_deposition
 from jaxdem.protocol.presets import SOFTENING, preset_fields, preset_scene, projection
-from jaxdem.runner import Runner
-from jaxdem.scene import ConfigError
-from jaxdem.sweep_file import parse_sweep
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import ConfigError
+from jaxdem.run.sweep_file import parse_sweep
 
 
 def parse(*argv):

@@ -12,9 +12,9 @@ import math
 import numpy as np
 
 import jaxdem as jd
-from jaxdem.model import prepare_deposition
+from jaxdem.protocol.model import prepare_deposition
 from jaxdem.protocol.similarity import soften
-from jaxdem.runner import Runner
+from jaxdem.run.runner import Runner
 
 # the paper's contact softened 100x with its damping rescaled (restitution 0.99)
 SCENE = soften(jd.Scene(aspect_ratio=2.0, n_grains=30, seed=2, insertion="surface",
@@ -101,6 +101,6 @@ def test_a_quench_the_step_cannot_integrate_is_refused_naming_the_field():
                      quench_threshold=1e-2, relax_threshold=1e-3)
     import pytest
 
-    with pytest.raises(jd.scene.ConfigError, match="quench_damping: .* unstable; lower it to"):
+    with pytest.raises(jd.ConfigError, match="quench_damping: .* unstable; lower it to"):
         prepare_deposition(scene)
     prepare_deposition(scene.replace(quench_damping=3.0))

@@ -13,7 +13,8 @@ import jax.monitoring
 import numpy as np
 import pytest
 
-from jaxdem import cli, io, report
+from jaxdem import cli, report
+from jaxdem.io import results as io
 
 GRID_D = (2.0, 5.0, 10.0)
 GRID_BO = (0.0, 1e3, 1e4)

@@ -18,8 +18,8 @@ import pytest
 
 from jaxdem.protocol.restitution import restitution
 from jaxdem.protocol.similarity import largest_softening, soften
-from jaxdem.scales import time_step
-from jaxdem.scene import ConfigError, Scene
+from jaxdem.protocol.scales import time_step
+from jaxdem.protocol.scene import ConfigError, Scene
 
 CASES = [(2.0, "grain"), (10.0, "wall")]
 SPEEDS = (0.5, 1.0, 3.0)  # [m/s] drops of 2-10 w onto the surface, falls from the top

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 from jaxdem import ConfigError, Runner, Scene, SimulationError, Wall, prepare_configuration
-from jaxdem.forces import list_forces, system_forces
-from jaxdem.geometry import Body, slot_geometry
-from jaxdem.model import (box_walls, check_precision, float32_spacing, grain_constants,
-                          prepare_deposition, time_step)
-from jaxdem.neighbors import brute_force_pairs, build, core_ends
-from jaxdem.runner import index
-from jaxdem.stress import forces_now
+from jaxdem.engine.forces import list_forces, system_forces
+from jaxdem.engine.geometry import Body, slot_geometry
+from jaxdem.protocol.model import (box_walls, check_precision, float32_spacing,
+                                   grain_constants, prepare_deposition, time_step)
+from jaxdem.engine.neighbors import brute_force_pairs, build, core_ends
+from jaxdem.run.runner import index
+from jaxdem.analysis.stress import forces_now
 
 CHUNK = 1000
 

@@ -5,14 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem.forces import ContactForces
-from jaxdem.model import Wall, box_walls, prepare_configuration
-from jaxdem.runner import Runner, index
-from jaxdem.scene import Scene
-from jaxdem.shapes import stadium_area
-from jaxdem.stress import (contact_counts, contact_moment, forces_now, grain_areas, grain_stress,
-                           load_balance, mean_stress, pressure_profile, principal_direction,
-                           principal_histogram, stress_from_moment)
+from jaxdem.engine.forces import ContactForces
+from jaxdem.protocol.model import Wall, box_walls, prepare_configuration
+from jaxdem.run.runner import Runner, index
+from jaxdem.protocol.scene import Scene
+from jaxdem.protocol.shapes import stadium_area
+from jaxdem.analysis.stress import (contact_counts, contact_moment, forces_now, grain_areas,
+                                    grain_stress, load_balance, mean_stress, pressure_profile,
+                                    principal_direction, principal_histogram,
+                                    stress_from_moment)
 
 
 _forces = jax.jit(forces_now, static_argnums=0)
@@ -274,7 +275,7 @@ def test_vmap_equals_one_at_a_time():
 
 def test_pressure_profile_against_direct_sum():
     # horizontal d = 2 rods on a lattice, hydrostatic grain stresses growing with depth
-    from jaxdem.state import Grains
+    from jaxdem.engine.state import Grains
 
     i, j = np.meshgrid(np.arange(16), np.arange(40), indexing="ij")
     pos = np.stack([1.25 + 2.5 * i.ravel(), 0.625 + 1.25 * j.ravel()], -1)

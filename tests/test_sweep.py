@@ -1,4 +1,4 @@
-"""Sweeps (jaxdem.sweep): a vmapped grid equals its points run alone, sharding
+"""Sweeps (jaxdem.run.sweep): a vmapped grid equals its points run alone, sharding
 changes nothing, a killed sweep resumes to the same result, bad files are refused.
 
 The grid is sweeps/tiny.toml (4 points: d in {2, 3} x Bo_g in {0, 1e3}, 40
@@ -30,13 +30,14 @@ import textwrap
 import numpy as np
 import pytest
 
-from jaxdem import io
-from jaxdem.measure import measure
-from jaxdem.model import prepare_deposition
-from jaxdem.runner import Runner
-from jaxdem.scene import ConfigError
-from jaxdem.sweep import (batch_simulation, grid_model, load_sweep, main, parse_sweep,
-                          parts_path, run_sweep)
+from jaxdem.io import results as io
+from jaxdem.analysis.measure import measure
+from jaxdem.protocol.model import prepare_deposition
+from jaxdem.run.runner import Runner
+from jaxdem.protocol.scene import ConfigError
+from jaxdem.run.sweep import (batch_simulation, grid_model, load_sweep, parse_sweep, parts_path,
+                              run_sweep)
+from jaxdem.run.sweep_command import main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, "sweeps", "tiny.toml")
@@ -187,7 +188,7 @@ def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
     out = str(tmp_path / "sharded.h5")
     code = textwrap.dedent(f"""
         import json, jax
-        from jaxdem.sweep import parse_sweep, run_sweep
+        from jaxdem.run.sweep import parse_sweep, run_sweep
         r = run_sweep(parse_sweep({tiny.text!r}), {out!r}, progress=False)
         leaf = r.state.grains.position
         print(json.dumps(dict(
@@ -228,7 +229,7 @@ def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
     out = str(tmp_path / "killed.h5")
     code = textwrap.dedent(f"""
         import os, signal
-        from jaxdem.sweep import parse_sweep, run_sweep
+        from jaxdem.run.sweep import parse_sweep, run_sweep
         def on_chunk(runner, k, count=[0]):
             count[0] += k == 1
             if count[0] == 10:
@@ -322,14 +323,14 @@ def test_two_workers_give_every_point_its_own_run_and_resume(tiny, tmp_path):
     out = str(tmp_path / "workers.h5")
     code = textwrap.dedent(f"""
         import json, os, signal, threading, jax
-        from jaxdem.sweep import load_sweep, run_sweep
+        from jaxdem.run.sweep import load_sweep, run_sweep
         # Ctrl-C as at a terminal, even when the suite was started with SIGINT ignored
         # (a background job): the child would inherit that and never be interrupted
         signal.signal(signal.SIGINT, signal.default_int_handler)
         sweep = load_sweep({str(toml)!r}).replace_options(checkpoint_seconds=1e9)
         # one model, compiled for device 0, then run on device 1: compiled again there
-        from jaxdem.model import prepare_deposition
-        from jaxdem.runner import Runner
+        from jaxdem.protocol.model import prepare_deposition
+        from jaxdem.run.runner import Runner
         sim = prepare_deposition(sweep.scenes[0])
         for dev in jax.devices():
             r = Runner.from_simulation(sim._replace(params=jax.device_put(sim.params, dev),
@@ -407,7 +408,7 @@ def test_bad_sweep_file_is_refused_naming_the_field(text, field):
 
 
 def test_cli_refuses_before_compiling(tmp_path, capsys):
-    from jaxdem.step import TRACES
+    from jaxdem.engine.step import TRACES
 
     bad = tmp_path / "bad.toml"
     bad.write_text("[scene]\nfeed_rat = 3\n[grid]\naspect_ratio = [2, 3]\n")
@@ -445,7 +446,7 @@ def test_batch_size_from_measured_footprint():
     import jax
     import jax.numpy as jnp
 
-    from jaxdem import sharding as sh
+    from jaxdem.run import sharding as sh
 
     x = jnp.ones((64, 1000), jnp.float32)
     compiled = jax.jit(lambda a: jnp.sin(a) @ a.T).lower(x).compile()

@@ -29,7 +29,7 @@ import sys
 import numpy as np
 
 import jaxdem as jd
-from jaxdem.model import box_walls
+from jaxdem.protocol.model import box_walls
 
 STEPS = {"cohesive": 1000, "deposition": 3000, "walls": 1000}
 

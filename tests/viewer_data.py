@@ -3,8 +3,8 @@ viewer tests (export, movie) read."""
 
 import numpy as np
 
-from jaxdem import frames, io
-from jaxdem.scene import Scene
+from jaxdem.io import frames, results as io
+from jaxdem.protocol.scene import Scene
 
 SCENE = Scene(aspect_ratio=3.0, n_grains=6, box_width_factor=4.0)
 N = 6  # grain slots

@@ -14,12 +14,12 @@ optax.adam on log(parameter) -> report``.
   ``jaxdem calibrate {restitution,friction,packing} --target T --out DIR``.
 
 Units: positions [w], time [s]; ``gamma_n`` [1/s], ``mu`` and ``Bo_g`` are the
-same numbers as in the :class:`~jaxdem.scene.Scene`.
+same numbers as in the :class:`~jaxdem.protocol.scene.Scene`.
 """
 
-from .experiments import (FRICTION_SCENE, PACKING_SCENE, RESTITUTION_SCENE, friction_experiment,
-                          loose_configuration, packing_experiment, proxy_volume_fraction,
-                          restitution_experiment)
+from .experiments import (FRICTION_SCENE, PACKING_SCENE, RESTITUTION_SCENE,
+                          friction_experiment, loose_configuration, packing_experiment,
+                          proxy_volume_fraction, restitution_experiment)
 from .fit import (Calibration, Evaluation, Experiment, bisection, calibrate, evaluate,
                   finite_difference)
 from .report import main, plot_loss_curve, run, write_report

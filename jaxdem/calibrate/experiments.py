@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import Body, segment_distance
-from ..model import Simulation, Wall, box_walls, grain_constants, prepare_configuration
-from ..scene import ConfigError, Scene
+from ..engine.geometry import Body, segment_distance
+from ..protocol.model import Simulation, Wall, box_walls, grain_constants, prepare_configuration
+from ..protocol.scene import ConfigError, Scene
 from .fit import Experiment
 
 RESTITUTION_SCENE = Scene(aspect_ratio=2.0, k_n=1e2, dtype="float64")

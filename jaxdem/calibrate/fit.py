@@ -2,10 +2,10 @@
 
 An :class:`Experiment` is a small scene, a horizon and an observable of the
 final state. :func:`evaluate` runs it (compiled once per static set-up and
-shared by every experiment with the same :class:`~jaxdem.state.Model`),
+shared by every experiment with the same :class:`~jaxdem.engine.state.Model`),
 :func:`calibrate` runs ``optax.adam`` on ``log(parameter)`` with the squared
 relative error of the observable as the loss, differentiated by
-``jax.value_and_grad`` through :func:`jaxdem.differentiable.rollout`.
+``jax.value_and_grad`` through :func:`jaxdem.calibrate.rollout.rollout`.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..differentiable import check, rollout
-from ..model import Simulation
-from ..scene import Scene
+from .rollout import check, rollout
+from ..protocol.model import Simulation
+from ..protocol.scene import Scene
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -108,7 +108,7 @@ def evaluate(exp: Experiment, value: float, target: Optional[float] = None,
              raise_errors: bool = True) -> Evaluation:
     """Observable at ``parameter = value``; with ``target`` also loss and gradient.
 
-    Raises (:func:`jaxdem.differentiable.check`) on a blow-up, a stale list or an
+    Raises (:func:`jaxdem.calibrate.rollout.check`) on a blow-up, a stale list or an
     overflow unless ``raise_errors`` is False.
     """
     measure, value_and_grad = _programs(exp)

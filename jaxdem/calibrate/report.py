@@ -13,9 +13,9 @@ from typing import Optional
 
 import numpy as np
 
-from ..differentiable import StaleNeighborListError
-from ..errors import CapacityError, SimulationError
-from ..scene import ConfigError
+from .rollout import StaleNeighborListError
+from ..engine.errors import CapacityError, SimulationError
+from ..protocol.scene import ConfigError
 from .experiments import (PACKING_SCENE, friction_experiment, packing_experiment,
                           restitution_experiment)
 from .fit import Calibration, Experiment, calibrate, evaluate

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..differentiable import check, rollout
+from .rollout import check, rollout
 from .fit import Experiment, _log, evaluate
 
 _SEGMENTS: dict = {}

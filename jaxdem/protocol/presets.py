@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from ..scales import box_geometry, feed_rate, time_step
-from ..scene import ConfigError, Scene
+from .scales import box_geometry, feed_rate, time_step
+from .scene import ConfigError, Scene
 from .similarity import soften
 
 SOFTENING = 50.0  # the fast protocol's k_n = 1e3 / 50 = 20 N/m^1.5 (non-cohesive points)

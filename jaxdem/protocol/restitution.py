@@ -26,9 +26,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..model import Wall, grain_constants, prepare_configuration
-from ..runner import Runner, index
-from ..scene import ConfigError, Scene
+from .model import Wall, grain_constants, prepare_configuration
+from ..run.runner import Runner, index
+from .scene import ConfigError, Scene
 
 TARGETS = ("grain", "wall")
 

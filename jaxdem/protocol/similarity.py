@@ -21,8 +21,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from ..scales import OVERLAP_RULE, time_step
-from ..scene import ConfigError, Scene
+from .scales import OVERLAP_RULE, time_step
+from .scene import ConfigError, Scene
 
 CONTACT_TIME_EXPONENT = 0.4  # t_c grows as s^(2/5) when k_n is divided by s
 
@@ -61,7 +61,7 @@ class SofteningLimit(NamedTuple):
 def largest_softening(scene: Scene, bound: float = OVERLAP_RULE) -> SofteningLimit:
     """Largest softening ``s`` for which the deepest expected overlap of ``scene``
     (an impact at the protocol's largest speed with cohesion and weight engaged at
-    once, :func:`jaxdem.scales.time_step`) stays below ``bound`` [w].
+    once, :func:`jaxdem.protocol.scales.time_step`) stays below ``bound`` [w].
 
     The overlap grows monotonically with ``s``; found by bisection on ``log s``.
     ``factor < 1`` means the scene already breaks the bound (it must be stiffened).

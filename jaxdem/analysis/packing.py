@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .state import Grains
+from ..engine.state import Grains
 
 N_ACROSS = 10  # samples across the width: w / 10
 BOTTOM_LAYERS = 2.0  # [L] excluded above the bottom

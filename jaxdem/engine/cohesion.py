@@ -1,7 +1,7 @@
 """The conservative cohesion switch: an impulse wherever a step's cohesive work is off.
 
 The cohesive pair force ``F_c f(G)`` derives from the potential ``F_c U(G)``
-(:mod:`jaxdem.contact`), but a step integrates it by the trapezoid rule: the
+(:mod:`jaxdem.engine.contact`), but a step integrates it by the trapezoid rule: the
 work done on a pair over a step of velocity Verlet is ``(Q_0 + Q_1) . dq / 2``
 with ``Q`` the pair's cohesive load (force on ``i``, torques on ``i`` and ``j``)
 at the two ends of the step and ``dq`` the displacement of the two bodies. That

@@ -1,5 +1,5 @@
 """Contact forces on every grain: the one place where the per-contact laws of
-:mod:`jaxdem.contact` and the geometry of :mod:`jaxdem.geometry` are lifted to
+:mod:`jaxdem.engine.contact` and the geometry of :mod:`jaxdem.engine.geometry` are lifted to
 the whole system.
 
 Layout is structure of arrays: neighbour pairs are ``(N, K)`` arrays of
@@ -11,7 +11,7 @@ record of contact history. Its force is computed once and applied as ``+F`` on
 momentum are conserved to round-off whatever the contact's slots do.
 
 The step evaluates only the occupied entries, gathered into a flat batch of
-shape ``(P,)`` (:mod:`jaxdem.pairs`); the measurements take the whole list.
+shape ``(P,)`` (:mod:`jaxdem.engine.pairs`); the measurements take the whole list.
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def _cohesion(model: Model, params: Params, g, valid, live, weights, bi: Body, b
 
     ``"pair"``: ``F_c U(G)`` with ``G`` the smooth minimum of the four
     vertex-to-segment gaps (dead slots included, so ``G`` is smooth), pulled at
-    the closest points (:func:`jaxdem.contact.pair_gap`). ``"contact"``: each live
+    the closest points (:func:`jaxdem.engine.contact.pair_gap`). ``"contact"``: each live
     slot ``k`` its own ``F_c w_k U(g_k)`` (``w_k`` the weights that count
     coincident slots once), so a rod lying on a rod is held at both ends.
     """
@@ -292,7 +292,7 @@ def system_forces(model: Model, params: Params, grains: Grains, contacts: Contac
     """Total force (gravity included) and torque on every slot; zero where inactive.
 
     ``entries`` are the list entries evaluated: the whole ``(N, K)`` list by
-    default, or the occupied ones (:func:`jaxdem.pairs.occupied`, the step's).
+    default, or the occupied ones (:func:`jaxdem.engine.pairs.occupied`, the step's).
     """
     e = whole_list(model, contacts) if entries is None else entries
     c = _forces_against(model, params, grains, e.other, e.take(contacts.pair_spring),

@@ -21,7 +21,7 @@ import sys
 import tempfile
 from typing import Callable, Optional
 
-from .scene import ConfigError
+from ..protocol.scene import ConfigError
 
 PROBE_PREFIX = ".jaxdem-probe-"
 
@@ -41,7 +41,7 @@ def reason(exc: BaseException) -> str:
 
 def target_of(filename: Optional[str]) -> Optional[str]:
     """The file an atomic write was making, from the name of its temporary file
-    (``.NAME.XXXXXXXX.tmp``, :func:`jaxdem.io.atomic_path`); other names unchanged."""
+    (``.NAME.XXXXXXXX.tmp``, :func:`jaxdem.io.results.atomic_path`); other names unchanged."""
     if not filename:
         return filename
     directory, base = os.path.split(os.fspath(filename))
@@ -88,7 +88,7 @@ def check_output_file(path: str, option: str):
     """Refuse (one ConfigError line naming ``option``) a file that cannot be written.
 
     Its directory may be missing if its parent exists (``results/run.h5`` in a
-    fresh checkout): the writer creates it (:func:`jaxdem.io.atomic_path`). A
+    fresh checkout): the writer creates it (:func:`jaxdem.io.results.atomic_path`). A
     file can be created there (probed, then removed); nothing is left behind.
     """
     path = os.path.normpath(os.fspath(path))

@@ -4,9 +4,9 @@ This is the only module that crosses the host/device boundary during a run.
 State always carries a leading batch axis ``B`` (``B = 1`` for a single scene).
 After each chunk the host reads a handful of scalars: neighbour overflow (the
 lists are re-allocated larger and the chunk re-run from its start), blow-ups
-(raised as :class:`~jaxdem.errors.SimulationError` with step, grain and cause)
+(raised as :class:`~jaxdem.engine.errors.SimulationError` with step, grain and cause)
 and, for depositions, whether every scene has finished. A
-:class:`~jaxdem.frames.Recorder` given as ``frames`` takes its snapshots at
+:class:`~jaxdem.io.frames.Recorder` given as ``frames`` takes its snapshots at
 chunk boundaries (chunks are never shortened for it) and the final state when a
 run ends.
 """
@@ -23,13 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import pairs
-from .errors import CapacityError, SimulationError
-from .host_arrays import host_stack
-from .model import Simulation
-from .neighbors import build
-from .state import Model, Params, SimState
-from .step import make_batched_step
+from ..engine import pairs
+from ..engine.errors import CapacityError, SimulationError
+from ..engine.host_arrays import host_stack
+from ..protocol.model import Simulation
+from ..engine.neighbors import build
+from ..engine.state import Model, Params, SimState
+from ..engine.step import make_batched_step
 
 MAX_CAPACITY = 512
 
@@ -141,7 +141,7 @@ class Runner:
         hint: appended to blow-up messages (e.g. the time-step limit).
         progress: ``callable(runner)`` called after each chunk, or None.
         checkpoint: ``callable(runner)`` called every ``checkpoint_seconds``.
-        frames: a :class:`~jaxdem.frames.Recorder` (snapshots between chunks), or None.
+        frames: a :class:`~jaxdem.io.frames.Recorder` (snapshots between chunks), or None.
     """
 
     model: Model

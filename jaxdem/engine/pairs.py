@@ -1,6 +1,6 @@
 """The occupied entries of the neighbour list, as one flat pair list for the step.
 
-The ``(N, K)`` list (:mod:`jaxdem.neighbors`) is sized by its fullest row, so
+The ``(N, K)`` list (:mod:`jaxdem.engine.neighbors`) is sized by its fullest row, so
 most of its entries are empty; the step's contact pass evaluates only the
 occupied ones. At each rebuild the flat indices ``i * K + k`` of the occupied
 entries are compacted, in row-major order, into ``Contacts.pairs`` of static

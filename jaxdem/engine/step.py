@@ -2,7 +2,7 @@
 
 ``step`` reads top to bottom: integrate (forces inside) -> cohesion switch
 impulses -> checks -> bookkeeping. Its contact pass evaluates the occupied
-entries of the neighbour list only (:mod:`jaxdem.pairs`).
+entries of the neighbour list only (:mod:`jaxdem.engine.pairs`).
 ``batched_step`` wraps it: insert grains -> rebuild lists -> step. Insertion and
 rebuilds are decided outside ``vmap`` on predicates reduced over the batch, so
 ``lax.cond`` stays a branch instead of turning into a select that runs the
@@ -28,7 +28,7 @@ TRACES = collections.Counter()  # model -> times its step was traced (tests: onc
 
 def _checks(params: Params, state: SimState, f) -> SimState:
     """Record the first blow-up: non-finite values, deep overlap, crossing cores
-    (``f``: the step's :class:`~jaxdem.forces.SystemForces`)."""
+    (``f``: the step's :class:`~jaxdem.engine.forces.SystemForces`)."""
     g = state.grains
     finite = jnp.all(jnp.isfinite(g.position), axis=1) & jnp.all(jnp.isfinite(g.velocity), axis=1)
     bad_finite = g.active & ~finite

@@ -2,7 +2,7 @@
 
 ``jaxdem export RESULT.h5 --format gsd|xyz|vtk --out PATH [--point I]`` writes
 the frames of grid point ``I`` (row ``I`` of the result; 0 for a single run)
-of the result's ``frames`` group (:mod:`jaxdem.frames`); a result without
+of the result's ``frames`` group (:mod:`jaxdem.io.frames`); a result without
 frames gives its final state as one frame. Only slots holding a grain are
 written, in slot order. Lengths stay in grain widths ``w`` (the result's unit;
 its ``width`` attribute gives ``w`` in metres), time in seconds.
@@ -48,7 +48,7 @@ THICKNESS = 1e-3  # [w] half-thickness of the rectangle that declares the rod to
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .cli import _Parser
+    from ..cli import _Parser
 
     p = _Parser(prog="jaxdem export",
                 description="Write a result's frames as GSD, extended XYZ or VTK files.")
@@ -206,7 +206,7 @@ def _vtu(f, a: float, r: float) -> str:
 
 
 def write_vtk(view: dict, directory: str) -> str:
-    from .io import atomic_path
+    from .results import atomic_path
 
     os.makedirs(directory, exist_ok=True)
     entries = []
@@ -227,7 +227,7 @@ def write_vtk(view: dict, directory: str) -> str:
 def export(path: str, fmt: str, out: str, point: int = 0) -> str:
     """Write ``point``'s frames of the result ``path`` as ``fmt`` to ``out``; returns
     the file written (the ``.pvd`` series for vtk)."""
-    from .io import atomic_path, open_result
+    from .results import atomic_path, open_result
 
     view = scene_view(open_result(path), point)
     if fmt == "vtk":
@@ -243,9 +243,9 @@ def export(path: str, fmt: str, out: str, point: int = 0) -> str:
 
 def check(args) -> None:
     """Every check that needs no work: ConfigError (one line naming the option)."""
-    from . import io
+    from . import results as io
     from .outputs import check_output_dir, check_output_file
-    from .scene import ConfigError
+    from ..protocol.scene import ConfigError
 
     io.check_result_file(args.file)
     if args.format == "gsd" and _missing("gsd"):
@@ -272,9 +272,9 @@ def _missing(module: str) -> bool:
 
 def main(argv: Optional[list] = None) -> int:
     """``jaxdem export``; the exit status (0 written, 1 the write failed, 2 bad input)."""
-    from .cli import UsageError
+    from ..cli import UsageError
     from .outputs import reason
-    from .scene import ConfigError
+    from ..protocol.scene import ConfigError
 
     argv = sys.argv[1:] if argv is None else list(argv)
     try:

@@ -1,8 +1,8 @@
 """A pure, reverse-differentiable rollout of one scene.
 
 ``rollout(model, params, state, n_steps)`` advances ``n_steps`` steps of
-:func:`jaxdem.step.make_step` inside ``lax.scan`` and can be differentiated
-with ``jax.grad`` with respect to any float leaf of :class:`~jaxdem.state.Params`
+:func:`jaxdem.engine.step.make_step` inside ``lax.scan`` and can be differentiated
+with ``jax.grad`` with respect to any float leaf of :class:`~jaxdem.engine.state.Params`
 (``params.replace(gamma_n=...)``) or of the initial state.
 
 Neighbour lists are kept out of the gradient (SPEC 5, NOTES):
@@ -36,10 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import CapacityError, SimulationError
-from .neighbors import build, needs_rebuild
-from .state import Model, Params, SimState
-from .step import make_step
+from ..engine.errors import CapacityError, SimulationError
+from ..engine.neighbors import build, needs_rebuild
+from ..engine.state import Model, Params, SimState
+from ..engine.step import make_step
 
 
 class StaleNeighborListError(RuntimeError):

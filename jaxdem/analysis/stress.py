@@ -3,7 +3,7 @@
 Sign convention: compression is positive. With ``l_c`` the vector from a grain's
 centre to contact point ``c`` and ``F_c`` the force that grain ``i`` exerts on
 its partner there (minus the force on ``i`` returned by
-:func:`jaxdem.forces.contact_forces`),
+:func:`jaxdem.engine.forces.contact_forces`),
 
     sigma_i = (1 / A_i) sum_c l_c (x) F_c,      sigma_ab = (1 / A_i) sum_c l_a F_b,
 
@@ -24,11 +24,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .forces import ContactForces, contact_forces, gather_mirrored, moments, on_grains
+from ..engine.forces import ContactForces, contact_forces, gather_mirrored, moments, on_grains
 from .orientation import angle_histogram
 from .packing import grain_length
-from .shapes import stadium_area
-from .state import Contacts, Grains, Model, Params
+from ..protocol.shapes import stadium_area
+from ..engine.state import Contacts, Grains, Model, Params
 
 RVE_LENGTHS = 5.0  # RVE side in grain lengths (paper: 5 d x 5 d)
 
@@ -62,7 +62,7 @@ def contact_moment(position, *contact_sets: ContactForces):
 
     Args:
         position: (N, 2) grain centres [w].
-        contact_sets: :class:`~jaxdem.forces.ContactForces` with fields
+        contact_sets: :class:`~jaxdem.engine.forces.ContactForces` with fields
             ``(N, M, S)`` (any M, S), forces zero where there is no contact.
     """
     total = jnp.zeros(position.shape[:1] + (2, 2), position.dtype)
@@ -132,7 +132,7 @@ def pressure_profile(stress, grains: Grains, box_width, surface, depth, rve_leng
         stress: (N, 2, 2) grain stresses [N/m].
         grains: one scene.
         box_width: ``W`` [w].
-        surface: free-surface height [w] (:func:`jaxdem.packing.surface_height`).
+        surface: free-surface height [w] (:func:`jaxdem.analysis.packing.surface_height`).
         depth: (n,) depths ``h / W`` of the RVE centres.
     """
     size = rve_lengths * grain_length(grains)

@@ -1,4 +1,4 @@
-"""From a :class:`~jaxdem.scene.Scene` (SI units) to the compiled world.
+"""From a :class:`~jaxdem.protocol.scene.Scene` (SI units) to the compiled world.
 
 Internal unit system: length = grain width ``w``, time = second, mass = kg.
 Hence forces are in ``kg w / s^2`` (``w`` newtons), Hertz stiffness becomes
@@ -6,7 +6,7 @@ Hence forces are in ``kg w / s^2`` (``w`` newtons), Hertz stiffness becomes
 ``kg / s^2`` are the same number in SI (N/m), whatever ``w`` is.
 
 The scene's derived scales (grain constants, box geometry, time step, what
-float32 resolves) live in :mod:`jaxdem.scales` and are re-exported here.
+float32 resolves) live in :mod:`jaxdem.protocol.scales` and are re-exported here.
 """
 
 from __future__ import annotations
@@ -19,19 +19,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import integrators, pairs
-from .deposition import empty_feed, locally_damped
-from .errors import MAX_OVERLAP
-from .forces import system_forces
-from .host_arrays import host_full, host_stack
-from .neighbors import build, empty_contacts, resized
-from .scales import (OVERLAP_RULE, TimeStep, box_geometry, check_precision,  # noqa: F401
-                     dynamic_overlap, feed_rate, float32_spacing,
-                     grain_constants, relax_force, release_height, resting_overlap, time_step,
-                     warn_unstable)
+from ..engine import integrators, pairs
+from ..engine.deposition import empty_feed, locally_damped
+from ..engine.errors import MAX_OVERLAP
+from ..engine.forces import system_forces
+from ..engine.host_arrays import host_full, host_stack
+from ..engine.neighbors import build, empty_contacts, resized
+from .scales import (OVERLAP_RULE, TimeStep, box_geometry,  # noqa: F401 (re-exported)
+                     check_precision, dynamic_overlap, feed_rate, float32_spacing,
+                     grain_constants, relax_force, release_height, resting_overlap,
+                     time_step, warn_unstable)
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
-from .state import Grains, Model, Params, SimState
+from ..engine.state import Grains, Model, Params, SimState
 
 PARK = -10.0  # [w] where empty slots wait
 

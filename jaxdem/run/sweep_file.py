@@ -3,7 +3,7 @@ tables of a TOML sweep, parsed and checked into a :class:`Sweep` of scenes.
 
 A sweep file::
 
-    [scene]            # Scene fields shared by every point (jaxdem.scene.Scene)
+    [scene]            # Scene fields shared by every point (jaxdem.protocol.scene.Scene)
     preset = "fast"    # optional: start from a preset (jaxdem.protocol.presets),
                        # else from Scene(); the fields below and the grid override it
     n_grains = 300
@@ -15,9 +15,9 @@ A sweep file::
     n_grains = ...
     [sweep]            # optional run options (SweepOptions)
     max_batch = 0
-    frames = 0         # snapshots per point (jaxdem.frames)
+    frames = 0         # snapshots per point (jaxdem.io.frames)
 
-Running a sweep is :mod:`jaxdem.sweep`.
+Running a sweep is :mod:`jaxdem.run.sweep`.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import itertools
 import sys
 from dataclasses import dataclass
 
-from .scene import ConfigError, Scene, coerce_fields
+from ..protocol.scene import ConfigError, Scene, coerce_fields
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -50,11 +50,11 @@ class SweepOptions:
         memory footprint and the memory available per device.
     batching: "auto", "grid" (one static model, one compiled program for the
         whole grid) or "shape" (points of equal shapes batched together with
-        their own model); see :func:`jaxdem.sharding.resolve_batching`.
+        their own model); see :func:`jaxdem.run.sharding.resolve_batching`.
     workers: batches integrated at once, one per device, each on its own
         (1: one batch at a time, sharded over every device); 0 picks one per
         CPU device on the CPU backend, 1 elsewhere
-        (:func:`jaxdem.sharding.resolve_workers`). With several workers a
+        (:func:`jaxdem.run.sharding.resolve_workers`). With several workers a
         batch holds one point unless ``max_batch`` says otherwise.
     chunk_steps: steps per compiled chunk; 0 takes the scenes' ``chunk_steps``.
     checkpoint_seconds: wall time between checkpoints [s]; < 0 takes the scenes'.
@@ -62,7 +62,7 @@ class SweepOptions:
     max_steps: stop a batch after this many steps (0: run until every point has
         relaxed or used its relaxation time); unfinished points say ``relaxed = false``.
     frames: snapshots kept per point, evenly spaced in simulated time, the last
-        its final state (:mod:`jaxdem.frames`); 0 keeps none.
+        its final state (:mod:`jaxdem.io.frames`); 0 keeps none.
     """
 
     max_batch: int = 0
@@ -167,7 +167,7 @@ def _preset(name, where: str):
     start from ``Scene()``, the paper's parameters in float32)."""
     if name is None:
         return lambda bond_number: {}
-    from .protocol.presets import PRESETS, preset_fields
+    from ..protocol.presets import PRESETS, preset_fields
 
     if name not in PRESETS:
         raise ConfigError(f"{where} [scene]: preset: expected one of {tuple(PRESETS)}, got {name!r}")
@@ -234,7 +234,7 @@ def grid_points(axes: list) -> list:
 
 def _check_points(sweep: Sweep):
     """Checks the engine would make at compile time, made now (float32 precision)."""
-    from .model import box_geometry, check_precision, check_quench
+    from ..protocol.model import box_geometry, check_precision, check_quench
 
     for i, scene in enumerate(sweep.scenes):
         try:

@@ -5,7 +5,7 @@ random free horizontal position of the insertion band, with a random
 orientation in [0, pi) and a random velocity, from a PRNG key folded with the
 step number, so a seed reproduces a run exactly. Room is checked against every
 active grain: insertion runs only on the steps where some scene of the batch is
-due (a batch-reduced ``lax.cond`` in :mod:`jaxdem.step`), so the check costs
+due (a batch-reduced ``lax.cond`` in :mod:`jaxdem.engine.step`), so the check costs
 nothing on the other steps.
 """
 
@@ -148,7 +148,7 @@ def progress(params: Params, state: SimState) -> SimState:
     something (the last one has landed), the mean kinetic energy below
     ``relax_threshold`` times that reference (the paper's criterion), and no
     grain with a net force above ``relax_force`` of its weight (``RELAX_FORCE``,
-    or what float32 can resolve: :func:`jaxdem.scales.relax_force`), the net
+    or what float32 can resolve: :func:`jaxdem.protocol.scales.relax_force`), the net
     force taken without the dashpots (springs, friction within its bound,
     cohesion and weight: what holds the grain at rest). Settled is
     the same with ``quench_threshold`` for the kinetic energy and no force

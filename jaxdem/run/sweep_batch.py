@@ -1,11 +1,11 @@
 """The batches of a sweep: each run to its end, its rows (and frames) recorded.
 
-:class:`_BatchRun` integrates the batches of :func:`jaxdem.sweep.run_sweep`
+:class:`_BatchRun` integrates the batches of :func:`jaxdem.run.sweep.run_sweep`
 one at a time (sharded over the devices) or one per worker thread, each with
 its own checkpoint (``OUT.ckpt`` or ``OUT.ckpt.bK``), and appends every
 finished batch to the parts file ``OUT.parts.npz``: its rows as ``bK/<name>``
 arrays (padding dropped), with ``bK/frames/<name>`` in the packed layout of
-:mod:`jaxdem.frames` when the sweep keeps frames (``[sweep] frames = K``).
+:mod:`jaxdem.io.frames` when the sweep keeps frames (``[sweep] frames = K``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def _batch_config(sweep: Sweep, layout: Layout, k: int) -> str:
 def _write_parts(path: str, meta: dict, arrays: dict):
     import numpy as np
 
-    from .io import atomic_path
+    from ..io.results import atomic_path
 
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -80,8 +80,8 @@ class _BatchRun:
 
         from . import checkpoint
         from . import sharding as sh
-        from .errors import SimulationError
-        from .measure import measure
+        from ..engine.errors import SimulationError
+        from ..analysis.measure import measure
         from .runner import Runner
 
         sweep, layout, meta = self.sweep, self.layout, self.meta
@@ -122,7 +122,7 @@ class _BatchRun:
             sim = sh.batch_simulation(scenes, start)
             runner = Runner(sim.model, place(sim.params), place(sim.state), **options)
             if sweep.options.frames:
-                from .frames import Recorder
+                from ..io.frames import Recorder
 
                 runner.frames = Recorder.for_run(runner, sweep.options.frames, widths,
                                                  sweep.options.max_steps or None)

@@ -5,7 +5,7 @@ laid out on a one-dimensional :class:`jax.sharding.Mesh` over ``jax.devices()``
 with the axis name ``"batch"``; every leaf gets ``NamedSharding(mesh,
 P("batch"))``, so each device integrates ``B / n_devices`` scenes and the only
 traffic between devices is the batch-reduced predicates of
-:mod:`jaxdem.step` (insert, rebuild) and the end-of-chunk flags. ``B`` is padded
+:mod:`jaxdem.engine.step` (insert, rebuild) and the end-of-chunk flags. ``B`` is padded
 to a multiple of the device count with copies of a point; the copies are
 dropped from the results.
 
@@ -170,8 +170,8 @@ def fit_batch(per_point_bytes: float, available: int, fraction: float, devices: 
 
 def grid_model(scenes):
     """The static model of a whole grid: each capacity the largest over the points,
-    the physics terms their union (as :func:`jaxdem.model.prepare_depositions`)."""
-    from . import model as engine
+    the physics terms their union (as :func:`jaxdem.protocol.model.prepare_depositions`)."""
+    from ..protocol import model as engine
 
     models = [engine._deposition_parts(s)[0] for s in scenes]
     return dataclasses.replace(
@@ -189,7 +189,7 @@ def batch_simulation(scenes, model):
     ``model`` (the grid's), so every batch of a grid runs one compiled program."""
     import jax.numpy as jnp
 
-    from . import model as engine
+    from ..protocol import model as engine
 
     sims = [engine._deposition_state(s, model, engine._deposition_parts(s)[1]) for s in scenes]
     stack = lambda *x: jnp.stack(x)  # noqa: E731
@@ -230,7 +230,7 @@ def resolve_workers(workers: int, n_points: int) -> int:
     backend (a CPU device is a thread: two of them integrate two batches on two
     cores, where one batch gains only ~1.3x from the second core), capped at the
     point count; 1 on accelerators (one wide batch fills one)."""
-    from .scene import ConfigError
+    from ..protocol.scene import ConfigError
 
     local = len(jax.local_devices())
     if workers == 0:
@@ -260,7 +260,7 @@ def own_shapes(scene) -> tuple:
     and cell capacity of its own static model. (Its cell grid is left out: the
     grid's height follows the expected pile height, which differs with Bo_g at
     equal shapes; a group takes its tallest.)"""
-    from . import model as engine
+    from ..protocol import model as engine
 
     m = engine._deposition_parts(scene)[0]
     return (m.n_slots, m.capacity, m.cell_capacity)

@@ -11,13 +11,13 @@ dataset                     shape        meaning [unit]
 ``state/position``          (B, N, 2)    centres of mass [w]
 ``state/angle``             (B, N)       axis against the horizontal [rad]
 ``state/active``            (B, N)       slot holds a grain (bool)
-``measure/*``               (B, ...)     the measurement dict (:mod:`jaxdem.measure`);
+``measure/*``               (B, ...)     the measurement dict (:mod:`jaxdem.analysis.measure`);
                                          axis datasets (names ending ``_depth`` or
                                          ``_bins``) have no batch axis
 ``relaxed``                 (B,)         the packing relaxed before the step limit (bool)
 ``steps``                   (B,)         steps integrated
 ``frames/*``                (B, F, ...)  optional: snapshots of the run in the packed
-                                         layout of :mod:`jaxdem.frames` (chunked,
+                                         layout of :mod:`jaxdem.io.frames` (chunked,
                                          gzip-compressed, one chunk per frame)
 ==========================  ===========  ===============================================
 
@@ -52,7 +52,7 @@ from typing import Mapping, Optional, Sequence
 import h5py
 import numpy as np
 
-from .scene import ConfigError, Scene
+from ..protocol.scene import ConfigError, Scene
 
 FORMAT_VERSION = 1  # the result layout; a reader refuses files of a later version
 
@@ -85,7 +85,7 @@ SPEC_MEASURE_KEYS = ("packing_fraction", "density_profile", "density_depth", "or
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 
@@ -166,15 +166,15 @@ def write_result(path: str, *, config, aspect, bond, position, angle, active, re
 
     Args:
         path: target file (its directory must exist).
-        config: the :class:`~jaxdem.scene.Scene` or the TOML text of the scene/sweep.
+        config: the :class:`~jaxdem.protocol.scene.Scene` or the TOML text of the scene/sweep.
         aspect, bond: (B,) aspect ratio and Bond number of each scene.
         position: (B, N, 2) [w]; angle: (B, N) [rad]; active: (B, N) bool.
         relaxed: (B,) bool; steps: (B,) steps integrated.
         dt: time step [s], scalar or (B,); wall_seconds: time spent integrating [s].
         width: grain width ``w`` [m], scalar or (B,).
-        measurements: ``{name: array}`` from :func:`jaxdem.measure.measure`, or
+        measurements: ``{name: array}`` from :func:`jaxdem.analysis.measure.measure`, or
             None to write no ``measure`` group.
-        frames: packed frames (:meth:`jaxdem.frames.Recorder.packed`), or None to
+        frames: packed frames (:meth:`jaxdem.io.frames.Recorder.packed`), or None to
             write no ``frames`` group.
     """
     text = config.to_toml() if isinstance(config, Scene) else str(config)
@@ -237,7 +237,7 @@ def _write_frames(f, frames: Mapping, b: int) -> None:
 
 def write_run(path: str, runner, scenes: Sequence[Scene], config=None,
               measurements: Optional[Mapping] = None) -> None:
-    """Write the state of a finished :class:`~jaxdem.runner.Runner` (batch of ``scenes``),
+    """Write the state of a finished :class:`~jaxdem.run.runner.Runner` (batch of ``scenes``),
     with its frames when it keeps some (``runner.frames``).
 
     ``config`` defaults to the single scene; pass the sweep's TOML text for a sweep.

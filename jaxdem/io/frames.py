@@ -31,7 +31,7 @@ the frames an uninterrupted one takes.
 Memory. A frame is computed on the device by one small jitted function of the
 state (:func:`frame_fields`), copied to the host and kept there as numpy
 arrays: device memory does not grow with ``K``. The frames are part of every
-checkpoint (:func:`jaxdem.checkpoint.save`), cut at the checkpoint's step, so a
+checkpoint (:func:`jaxdem.run.checkpoint.save`), cut at the checkpoint's step, so a
 resumed run re-takes exactly the frames it had not saved and ends with the same
 frames as an uninterrupted one.
 
@@ -61,7 +61,7 @@ name                              shape       meaning [unit]
 ``contact_force``                 (C,)        normal force, compression positive [N]
 ================================  ==========  =========================================
 
-A contact is one touching slot (:mod:`jaxdem.geometry`): a rod lying along
+A contact is one touching slot (:mod:`jaxdem.engine.geometry`): a rod lying along
 another touches it at two points and is listed twice, once per point.
 """
 
@@ -77,7 +77,7 @@ UNITS = {"step": "1", "time": "s", "position": "w", "angle": "rad", "velocity": 
          "angular_velocity": "rad/s", "active": "bool", "pressure": "N/m", "count": "1",
          "every": "1", "dt": "s", "contact_start": "1", "contact_count": "1", "contact_pair": "1",
          "contact_point": "w", "contact_force": "N"}
-PARK = -10.0  # [w] position of padded slots (jaxdem.model.PARK)
+PARK = -10.0  # [w] position of padded slots (jaxdem.protocol.model.PARK)
 
 _FIELDS: dict = {}
 
@@ -119,7 +119,7 @@ def frame_fields(model):
         import jax
         import jax.numpy as jnp
 
-        from .stress import forces_now, grain_stress
+        from ..analysis.stress import forces_now, grain_stress
 
         def one(params, state):
             g = state.grains
@@ -148,8 +148,8 @@ def _normal_force(model, params, grains, other, c):
     grain (compression positive), shape of ``c.fx``."""
     import jax.numpy as jnp
 
-    from .geometry import Body, slot_geometry
-    from .neighbors import all_bodies
+    from ..engine.geometry import Body, slot_geometry
+    from ..engine.neighbors import all_bodies
 
     n = model.n_slots
     bodies = all_bodies(grains, params)
@@ -212,7 +212,7 @@ class Recorder:
 
     def after_chunk(self, runner):
         """Take the frames due at this chunk boundary (called by the runner)."""
-        from .sharding import to_host
+        from ..run.sharding import to_host
 
         steps = np.asarray(to_host(runner.state.step)).reshape(-1)
         done = np.asarray(to_host(runner.state.feed.done)).reshape(-1)
@@ -235,7 +235,7 @@ class Recorder:
 
     def finish(self, runner):
         """Append every scene's final state as its last frame (unless it is one)."""
-        from .sharding import to_host
+        from ..run.sharding import to_host
 
         steps = np.asarray(to_host(runner.state.step)).reshape(-1)
         todo = [b for b in range(self.n_scenes) if self._last_step(b) != steps[b]]
@@ -249,7 +249,7 @@ class Recorder:
         return int(self.frames[b][-1]["step"]) if self.frames[b] else -1
 
     def _take(self, runner, scenes):
-        from . import sharding
+        from ..run import sharding
 
         fields = frame_fields(runner.model)(runner.params, runner.state)
         fields = sharding.to_host(fields)
@@ -361,7 +361,7 @@ def concatenate(parts: list, order=None) -> dict:
 
 
 def scene_frames(data: dict, b: int) -> list:
-    """Frames of scene ``b`` of a result read by :func:`jaxdem.io.open_result`, as a list
+    """Frames of scene ``b`` of a result read by :func:`jaxdem.io.results.open_result`, as a list
     of dicts (``time`` [s], ``step``, grain fields, ``contact_*``); a result without
     frames gives its final state as the one frame (no velocities nor contacts)."""
     if "frames/count" in data:

@@ -44,8 +44,8 @@ Stresses are in ``kg / s^2`` internally, which is their SI value in N/m. The
 neighbour list is rebuilt at the final positions before forces are evaluated
 (springs carried over), so a list left stale by the last step loses nothing; if
 ``neighbor_overflow`` is set, re-run with larger capacities. Definitions and
-excluded boundary layers: :mod:`jaxdem.packing`, :mod:`jaxdem.orientation`,
-:mod:`jaxdem.stress`, :mod:`jaxdem.janssen`.
+excluded boundary layers: :mod:`jaxdem.analysis.packing`, :mod:`jaxdem.analysis.orientation`,
+:mod:`jaxdem.analysis.stress`, :mod:`jaxdem.analysis.janssen`.
 """
 
 from __future__ import annotations
@@ -55,10 +55,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .janssen import fit_janssen
-from .neighbors import build
+from ..engine.neighbors import build
 from .orientation import angle_bins, order_parameter, orientation_histogram
 from .packing import packing, samples_along
-from .state import Model, Params, SimState
+from ..engine.state import Model, Params, SimState
 from .stress import (contact_counts, coordination, forces_now, grain_areas, grain_stress,
                      load_balance, pressure_profile, principal_histogram)
 

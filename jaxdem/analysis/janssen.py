@@ -2,7 +2,7 @@
 
 ``x = h / W`` is the depth below the free surface in box widths, so the fitted
 ``h_s`` is ``h_s / W``. The fit is least squares over the points a mask selects
-(in :mod:`jaxdem.measure`: the RVEs wholly below the surface, i.e. below the top
+(in :mod:`jaxdem.analysis.measure`: the RVEs wholly below the surface, i.e. below the top
 layer where the profile is not Janssen, and above the bottom).
 
 Method (variable projection): for a given ``h_s`` the best ``sigma_m`` is linear,

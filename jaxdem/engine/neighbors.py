@@ -1,7 +1,7 @@
 """Fixed-capacity Verlet neighbour lists built from a cell grid.
 
 A grain pair ``(i, j)`` is listed once, in row ``i < j`` (a half list: the
-force is computed once and applied to both, :mod:`jaxdem.forces`), when the distance between the two core segments is below
+force is computed once and applied to both, :mod:`jaxdem.engine.forces`), when the distance between the two core segments is below
 ``R_i + R_j + skin``. Walls are bodies ``N .. N + n_w - 1`` of the same list, so
 a grain pays for a wall only while it is near it; empty entries hold the
 sentinel ``N + n_w``. The list stays valid while every core endpoint has moved
@@ -10,8 +10,8 @@ combination of its endpoints, so no segment distance can then have shrunk by
 more than ``skin``.
 
 Each build also compacts the occupied entries into the flat pair list the step
-evaluates (:mod:`jaxdem.pairs`). Capacities are static
-(:class:`jaxdem.state.Model`). An overflowing list, pair list or cell sets
+evaluates (:mod:`jaxdem.engine.pairs`). Capacities are static
+(:class:`jaxdem.engine.state.Model`). An overflowing list, pair list or cell sets
 ``Contacts.overflow``; the runner re-allocates on the host and re-runs the
 chunk, so a contact is never silently missing. Tangential springs are carried
 across a rebuild by matching neighbour indices, never list slots.

@@ -1,7 +1,7 @@
 """Derived scales of a scene: grain constants, box geometry, the time step and the
 overlaps it is built on, and what float32 can resolve.
 
-Internal units as in :mod:`jaxdem.model`: lengths in widths ``w``, time in s,
+Internal units as in :mod:`jaxdem.protocol.model`: lengths in widths ``w``, time in s,
 mass in kg, so the Hertz stiffness is ``k_n sqrt(w)`` and gravity ``g / w``.
 
 The time step follows SPEC 3 with two corrections: a contact at a rod's tip
@@ -17,7 +17,7 @@ import math
 import warnings
 from typing import NamedTuple
 
-from .deposition import RELAX_FORCE
+from ..engine.deposition import RELAX_FORCE
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
 

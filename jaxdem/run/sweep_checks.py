@@ -1,8 +1,8 @@
 """What ``jaxdem sweep`` checks before it compiles, and says when a write fails.
 
-Kept apart from :mod:`jaxdem.sweep` (the runner): the outputs of a sweep
+Kept apart from :mod:`jaxdem.run.sweep` (the runner): the outputs of a sweep
 (``OUT``, ``OUT.parts.npz``, ``OUT.ckpt``) are probed with
-:func:`jaxdem.outputs.check_output_file`; ``--resume`` reads the parts file and
+:func:`jaxdem.io.outputs.check_output_file`; ``--resume`` reads the parts file and
 every batch checkpoint in full, so a damaged one is one line (exit status 2)
 before any batch runs.
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import glob
 import os
 
-from .outputs import check_output_file, reason, target_of
+from ..io.outputs import check_output_file, reason, target_of
 
 
 def check_outputs(out: str):

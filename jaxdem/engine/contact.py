@@ -2,7 +2,7 @@
 
 Internal units: lengths in widths ``[w]``, time in seconds, mass in kilograms, so
 forces are in ``kg w / s^2`` (one unit is ``w`` newtons) and stiffnesses are
-converted once in :mod:`jaxdem.model`.
+converted once in :mod:`jaxdem.protocol.model`.
 """
 
 from __future__ import annotations

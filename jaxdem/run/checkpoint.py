@@ -3,10 +3,10 @@
 A checkpoint is an ``.npz`` file (written atomically: temporary file, fsync,
 rename) holding every leaf of the batched ``params`` and ``state`` pytrees as a
 numpy array (named by field path, e.g. ``state.grains.position``), and a JSON
-``meta`` entry with the static :class:`~jaxdem.state.Model` fields (capacities
+``meta`` entry with the static :class:`~jaxdem.engine.state.Model` fields (capacities
 grown during the run included), the configuration text, its SHA-256 hash, the
 wall time integrated so far and the jaxdem version. A run that keeps frames
-(:mod:`jaxdem.frames`) also stores them, cut at the checkpoint's step, as
+(:mod:`jaxdem.io.frames`) also stores them, cut at the checkpoint's step, as
 ``frames.<name>`` arrays in the packed layout, and their schedule as ``meta["frames"]``.
 
 Bit-for-bit resumption: the runner checkpoints only at chunk boundaries and
@@ -32,8 +32,8 @@ from typing import Optional
 
 import numpy as np
 
-from .io import atomic_path
-from .scene import ConfigError, Scene, dump_toml
+from ..io.results import atomic_path
+from ..protocol.scene import ConfigError, Scene, dump_toml
 
 FORMAT = "jaxdem-checkpoint-1"
 HOST_ONLY = ("checkpoint_seconds",)  # scene fields that cannot change the trajectory
@@ -67,7 +67,7 @@ class Header:
     path: str
     config: str  # canonical configuration text
     config_hash: str
-    model: object  # jaxdem.state.Model
+    model: object  # jaxdem.engine.state.Model
     steps: tuple  # (B,) steps integrated
     wall_seconds: float  # [s] integrated so far
     reallocations: int
@@ -78,9 +78,9 @@ class Header:
 @dataclasses.dataclass(frozen=True)
 class Checkpoint:
     header: Header
-    params: object  # jaxdem.state.Params, leading axis B
-    state: object  # jaxdem.state.SimState, leading axis B
-    frames: Optional[dict] = None  # packed frames (jaxdem.frames), or None
+    params: object  # jaxdem.engine.state.Params, leading axis B
+    state: object  # jaxdem.engine.state.SimState, leading axis B
+    frames: Optional[dict] = None  # packed frames (jaxdem.io.frames), or None
 
     @property
     def model(self):
@@ -100,7 +100,7 @@ def _flatten(obj, prefix: str, arrays: dict):
 
 
 def _stall_steps(a: dict):
-    from .model import STALL_TIME
+    from ..protocol.model import STALL_TIME
 
     return np.maximum(20 * a["params.feed_interval"],
                       np.ceil(STALL_TIME / a["params.dt"]).astype(np.int32)).astype(np.int32)
@@ -168,9 +168,9 @@ def save(path: str, runner, config, frames=None) -> None:
 
     Args:
         path: checkpoint file (``.npz`` content, any name).
-        runner: a :class:`~jaxdem.runner.Runner` at a chunk boundary.
+        runner: a :class:`~jaxdem.run.runner.Runner` at a chunk boundary.
         config: the :class:`Scene` (or the sweep's TOML text) the run was made from.
-        frames: the run's :class:`~jaxdem.frames.Recorder` (default: ``runner.frames``
+        frames: the run's :class:`~jaxdem.io.frames.Recorder` (default: ``runner.frames``
             if it has one); its frames up to the state's step are saved.
     """
     arrays = {}
@@ -180,7 +180,7 @@ def save(path: str, runner, config, frames=None) -> None:
     if frames is not None:
         packed = frames.packed(upto=np.asarray(runner.state.step))
         arrays.update({"frames." + k: v for k, v in packed.items()})
-    from . import __version__
+    from .. import __version__
 
     meta = {
         "format": FORMAT, "config": config_text(config), "config_hash": config_hash(config),
@@ -195,7 +195,7 @@ def save(path: str, runner, config, frames=None) -> None:
 
 
 def _model_from(fields: dict):
-    from .state import Model
+    from ..engine.state import Model
 
     known = {f.name for f in dataclasses.fields(Model)}
     unknown = set(fields) - known
@@ -309,7 +309,7 @@ def check_config(path: str, config) -> Header:
     if header.config_hash != config_hash(config):
         raise ConfigError(f"resume: {path} was written for another configuration: "
                           f"{_difference(header.config, config)}")
-    from . import __version__
+    from .. import __version__
 
     if header.jaxdem_version != __version__:
         warnings.warn(f"resume: {path} was written by jaxdem {header.jaxdem_version}, this is "
@@ -326,7 +326,7 @@ def load(path: str, config=None) -> Checkpoint:
         import jax
 
         jax.config.update("jax_enable_x64", True)
-    from .state import Params, SimState
+    from ..engine.state import Params, SimState
 
     frames = {k[len("frames."):]: v for k, v in arrays.items() if k.startswith("frames.")}
     used: set = {"frames." + k for k in frames}
@@ -348,7 +348,7 @@ def check_frames(path: str, header: Header, count: int) -> None:
 
 
 def restore(ckpt: Checkpoint, width=None, **runner_kwargs):
-    """A :class:`~jaxdem.runner.Runner` continuing from ``ckpt`` (same chunk sequence);
+    """A :class:`~jaxdem.run.runner.Runner` continuing from ``ckpt`` (same chunk sequence);
     its frames, when the checkpoint keeps some, continue in ``runner.frames``
     (``width``: the scenes' grain width ``w`` [m], for the contact forces in N)."""
     from .runner import Runner
@@ -356,7 +356,7 @@ def restore(ckpt: Checkpoint, width=None, **runner_kwargs):
     runner = Runner(ckpt.model, ckpt.params, ckpt.state, wall_seconds=ckpt.header.wall_seconds,
                     reallocations=ckpt.header.reallocations, **runner_kwargs)
     if ckpt.header.frames:
-        from .frames import Recorder
+        from ..io.frames import Recorder
 
         if width is None:
             raise ValueError("restore: a checkpoint with frames needs the grain width")

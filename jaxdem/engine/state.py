@@ -1,7 +1,7 @@
 """Simulation state and parameters as pytrees.
 
 ``N`` is the number of grain slots (capacity), ``K`` the neighbour capacity,
-``P`` the capacity of the flat list of occupied entries (:mod:`jaxdem.pairs`),
+``P`` the capacity of the flat list of occupied entries (:mod:`jaxdem.engine.pairs`),
 ``n_w`` the number of walls. Lengths in widths ``[w]``, time in seconds, mass in
 kg; forces in ``kg w / s^2``. Everything that may differ between the points of
 a sweep is an array leaf; shapes and the set of force terms are static
@@ -30,7 +30,7 @@ class Model:
     pair_capacity: int = 0  # P, occupied list entries (0: N K, the whole list)
     integrator: str = "verlet"  # "verlet" | "gear"
     cohesion: bool = False  # Bo_g > 0 somewhere
-    cohesion_sharing: str = "pair"  # "pair" | "contact" (jaxdem.contact)
+    cohesion_sharing: str = "pair"  # "pair" | "contact" (jaxdem.engine.contact)
     friction: bool = True  # mu > 0: tangential springs with history
     damping: bool = True
     gravity: bool = True
@@ -156,7 +156,7 @@ class SimState:
     kinetic_energy: jnp.ndarray  # mean kinetic energy per active grain [kg w^2/s^2]
     touching: jnp.ndarray  # (N,) int32, bodies in contact with each grain after the step
     force_residual: jnp.ndarray  # largest |net force without dashpots| / (m g) over active grains
-    error: jnp.ndarray  # int32 error code (jaxdem.errors), 0 = fine
+    error: jnp.ndarray  # int32 error code (jaxdem.engine.errors), 0 = fine
     error_step: jnp.ndarray  # int32
     error_grain: jnp.ndarray  # int32
     error_value: jnp.ndarray  # float, the offending value (overlap, ...)

@@ -80,7 +80,7 @@ class Scene:
             quench starts; it must be above ``relax_threshold``.
         quench_after: [s] the quench also starts this long after every grain has
             landed (the first step after the feed's end at which every grain has
-            touched something since its insertion, :attr:`jaxdem.state.Feed.landed_step`), whatever the kinetic
+            touched something since its insertion, :attr:`jaxdem.engine.state.Feed.landed_step`), whatever the kinetic
             energy (0, default: no time trigger). A cohesive pile of nearly
             elastic grains rings on its bonds (kinetic energy at 1e-3 to 1e-1 of
             its peak for seconds) and never meets the threshold.
