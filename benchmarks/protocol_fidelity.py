@@ -63,7 +63,8 @@ PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0, mu=
              checkpoint_seconds=120.0)
 SOFT = 50.0  # the fast protocol's softening: k_n = 20 N/m^1.5, contacts 4.8x longer
 # grains enter 3 w above the surface at the speed of the fall from the top band, 4x the
-# top insertion's room-limited feed, and the quench starts 0.1 s after the feed at the latest
+# top insertion's room-limited feed, and the quench starts 0.1 s after every grain has landed
+# (touched something since its insertion) at the latest
 FALL = dict(insertion="fall", drop_height=3.0, feed_rate=1000.0, quench_after=0.1)
 # the quench 0.05 s after the last grain's first impact at the latest, with Cundall's local
 # damping beside the contact damping (Scene.quench_local_damping)
@@ -100,13 +101,15 @@ ROWS = {
     "fast-dt12": ("fast, dt = t_c / 12", _fast(dt_fraction=12.0)),
     "soft10": ("k_n / 10, damping / 10^0.4", lambda s: soften(s, 10.0)),
     "paper-fall": ("paper's contact; the fall from the top reproduced 3 w above the surface, "
-                   "feed 1000/s (4x), quench 0.1 s after the feed", _paper(**FALL)),
+                   "feed 1000/s (4x), quench 0.1 s after all have landed", _paper(**FALL)),
     "fast-fall": (f"k_n / {SOFT:g} (restitution kept) and the insertion, feed and quench of "
                   "paper-fall", _fast(**FALL)),
-    "paper-quench": ("paper's contact; quench (contact damping x 100) 0.05 s after the feed "
-                     "at the latest", _paper(quench_after=LOCAL["quench_after"])),
-    "paper-local": ("paper's contact; quench 0.05 s after the feed at the latest, with local "
-                    "damping 0.7 (Cundall)", _paper(**LOCAL)),
+    "paper-quench": ("paper's contact; quench (contact damping x 100) 0.05 s after all "
+                     "have landed at the latest", _paper(quench_after=LOCAL["quench_after"])),
+    "paper-local": ("paper's contact; quench 0.05 s after all have landed at the latest, "
+                    "with local damping 0.7 (Cundall)", _paper(**LOCAL)),
+    "paper-fall-local": ("paper's contact; the insertion and feed of paper-fall, the quench of "
+                         "paper-local", _paper(**{**FALL, **LOCAL})),
 }
 
 

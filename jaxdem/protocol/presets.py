@@ -10,8 +10,9 @@ itself (:func:`contact_softening`); in both, grains released at the top of the
 box as in the paper, a box 8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
 to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
 settled) until the pile is static. A cohesive pile never meets the quench's kinetic
-threshold (its bonds ring), so with cohesion the quench starts 0.05 s after the last
-grain's first impact at the latest and adds Cundall's local damping
+threshold (its bonds ring), so with cohesion the quench starts 0.05 s after every
+grain has landed (touched something since its insertion) at the latest and adds
+Cundall's local damping
 (``COHESIVE_QUENCH``). What each of these trades does to the paper's observables is
 measured in ``benchmarks/protocol_fidelity.py`` (the README's fidelity table).
 
@@ -40,14 +41,13 @@ FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
                      quench_damping=100.0)
 
 # what the fast protocol adds where grains cohere (Bo_g > 0): the quench at the latest
-# 0.05 s after the last grain's first impact, with Cundall's local damping 0.7 beside the
-# contact damping. Measured on 40 rods, d = 10, Bo_g = 1e4, the paper's contact, three
-# seeds (benchmarks/cohesive_relaxation.py): relaxed 2 of 3 against 1 of 3, in 126,000-
-# 134,000 steps after the quench started against 285,000 (the one the contact quench
-# relaxes); S and z of the relaxed piles the same to three digits (README, Protocols).
-# quench_after counts from the first step at which every grain touches something (before,
-# from the feed's end plus the longest fall from the insertion band: 0.40 s in a tall box
-# of 300 rods at d = 10, which put the trigger after the 0.4 s allowance).
+# 0.05 s after every grain has landed (Feed.landed_step), with Cundall's local damping 0.7
+# beside the contact damping. Measured on 40 rods, d = 10, Bo_g = 1e4, the paper's contact,
+# three seeds (benchmarks/cohesive_relaxation.py): static 2 of 3 against 0 of 3 with the
+# contact quench alone, 30,000 and 286,000 steps after the quench started; S and z of the
+# static piles within 0.01 of the contact quench's (README, Protocols). quench_after counted
+# before from the feed's end plus the longest fall from the insertion band: 0.40 s in a
+# tall box of 300 rods at d = 10, which put the trigger after the 0.4 s allowance.
 COHESIVE_QUENCH = dict(quench_after=0.05, quench_local_damping=0.7)
 
 
