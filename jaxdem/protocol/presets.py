@@ -58,10 +58,10 @@ def contact_softening(name: str, bond_number: float) -> float:
     cohesive contact is not self-similar: the work to pull a bond apart from rest is
     ``F_c (0.9 d_c + 0.6 delta_eq)`` with ``delta_eq = (F_c / k_n)^(2/3)`` the resting
     overlap under the pull, which for the paper's grains is 10-40 times ``d_c``, so
-    the well deepens as ``s^(2/3)``. (The measured fall of the volume fraction with
-    ``s`` quoted here before, 0.68 -> 0.51 at d = 2, Bo_g = 1e4, came from runs on the
-    engine before the cohesion switch kept its debt; the paper-contact reference
-    re-run today gives 0.553, and the softened rows are to be re-run.)
+    the well deepens as ``s^(2/3)``. Measured at d = 2, Bo_g = 1e4 (README, fidelity
+    table): 10x softened, phi 0.566 +- 0.077 against the paper contact's 0.653 +-
+    0.014 (three seeds, none static); 50x softened, the pile still rings at its limit
+    (phi 0.48, one seed).
     """
     return SOFTENING if name == "fast" and bond_number == 0 else 1.0
 
