@@ -155,8 +155,8 @@ def progress(params: Params, state: SimState) -> SimState:
     test, or ``quench_steps`` after every grain has landed whatever the kinetic
     energy (when set; counted from :attr:`Feed.landed_step`, the first step at which
     the feed has ended and every grain has touched something since its insertion,
-    so no grain is quenched before its first impact); it stays set once met and switches the quench on
-    (:func:`quenched`).
+    so no grain is quenched before its first impact); it stays set once met and
+    switches the quench on (:func:`quenched`).
     """
     feed = state.feed
     ke = state.kinetic_energy
