@@ -23,7 +23,11 @@ and pile size. The side walls do not attract grains here (``wall_cohesion =
 False``; the paper's walls do): at ``Bo_g = 1e4`` grains released at the top of a
 box only 8 d wide stick to cohesive walls on their way down and bridge the box (a
 d = 2 pile hung from the walls with empty bands below it and grew into the
-insertion band, where the feed found no room). Each other row changes one thing
+insertion band, where the feed found no room). The tangential spring of every row
+is ``"elongation"`` (``dxi/dt = v_t``, the law of the paper's text, with which these
+rows were first run) unless the row names the ``"conservative"`` spring, the engine's
+default since the elongation law was found to pump energy into cohesive piles
+(:func:`jaxdem.engine.contact.tangential_force`). Each other row changes one thing
 (``ROWS``).
 
 Observables per run (``measure/``): bulk volume fraction, ``S = <cos 2 theta>``,
@@ -60,7 +64,7 @@ PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0, mu=
              cohesion_range=1e-4, dt_fraction=20.0, integrator="verlet", dtype="float64",
              box_width_factor=8.0, insertion="top", feed_rate=5000.0, wall_cohesion=False,
              relax_threshold=1e-6, max_relax_time=0.4, quench_damping=100.0, chunk_steps=4000,
-             checkpoint_seconds=120.0)
+             checkpoint_seconds=120.0, tangential_spring="elongation")
 SOFT = 50.0  # the fast protocol's softening: k_n = 20 N/m^1.5, contacts 4.8x longer
 # grains enter 3 w above the surface at the speed of the fall from the top band, 4x the
 # top insertion's room-limited feed, and the quench starts 0.1 s after every grain has landed
@@ -110,6 +114,14 @@ ROWS = {
                     "with local damping 0.7 (Cundall)", _paper(**LOCAL)),
     "paper-fall-local": ("paper's contact; the insertion and feed of paper-fall, the quench of "
                          "paper-local", _paper(**{**FALL, **LOCAL})),
+    "paper-cons": ("paper's contact with the conservative tangential spring (the engine's "
+                   "default since it was found to pump energy)",
+                   _paper(tangential_spring="conservative")),
+    "paper-local-cons": ("paper-local with the conservative tangential spring (the fast "
+                         "protocol at cohesive points)",
+                         _paper(tangential_spring="conservative", **LOCAL)),
+    "fast-cons": ("fast with the conservative tangential spring (the fast protocol without "
+                  "cohesion)", _fast(tangential_spring="conservative")),
 }
 
 

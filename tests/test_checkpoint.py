@@ -2,6 +2,7 @@
 and a SIGKILLed run resumed from its checkpoint matching an uninterrupted run bit for bit.
 """
 
+import json
 import os
 import signal
 import subprocess
@@ -195,7 +196,8 @@ def test_kill_and_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
 
 def test_checkpoint_of_an_older_version_gains_the_new_leaves(fresh, tmp_path):
     """Leaves added since (quench, stalled-feed guard) take the values that reproduce
-    the older engine: the quench off, a stall counted from the resume."""
+    the older engine: the quench off, a stall counted from the resume, the elongation
+    spring its springs were written with."""
     path = str(tmp_path / "c.ckpt")
     checkpoint.save(path, fresh, TINY)
     with np.load(path) as npz:
@@ -204,9 +206,13 @@ def test_checkpoint_of_an_older_version_gains_the_new_leaves(fresh, tmp_path):
     assert len(dropped) == len(checkpoint.UPGRADES)
     for key in dropped:
         kept.pop(key)
+    meta = json.loads(str(kept["meta"]))
+    assert meta["model"].pop("tangential_spring") == "conservative"
+    kept["meta"] = np.array(json.dumps(meta))
     with open(path, "wb") as fh:
         np.savez(fh, **kept)
     ckpt = checkpoint.load(path, TINY)
+    assert ckpt.model.tangential_spring == "elongation"
     assert np.all(np.asarray(ckpt.params.quench_damping) == 1.0)
     assert not np.any(np.asarray(ckpt.state.feed.settled))
     np.testing.assert_array_equal(np.asarray(ckpt.params.stall_steps),

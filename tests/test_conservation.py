@@ -16,6 +16,8 @@
       (orders 2.9 and 2.7; before, on the floor: +2.25, +1.34, +0.26 x E_impact)
 
 - A quasi-static loop of a rod in its two end gaps does no work.
+- The tangential spring gives back what it took over a press-and-slide loop
+  (``"conservative"``), where the elongation spring gains a share set by hand.
 
 Internal units: lengths in widths, time in s, mass in kg.
 """
@@ -290,3 +292,46 @@ def test_a_grain_still_falling_is_not_relaxed():
     # relaxation is declared only once the last grain touches something
     assert int(s.step) >= landed_at - scene.chunk_steps
     assert int(s.step) - int(s.feed.feed_end_step) > 10
+
+
+
+@pytest.mark.parametrize("law", ["conservative", "elongation"])
+def test_a_press_and_slide_loop_of_the_tangential_spring(law):
+    """One contact point, no damping, no slip: slide by ``u`` at the overlap ``delta_1``,
+    press to ``delta_2`` with the spring stretched, slide back by ``u``, release.
+
+    The ``"elongation"`` spring (``dxi/dt = v_t``) ends unstretched, back where it
+    started, having done the work ``k_t u^2 (sqrt(delta_2) - sqrt(delta_1)) / 2 > 0`` on
+    the body (by hand): it gives back more than it took, the energy a strongly cohesive
+    pile at the paper's contact gained from it (``benchmarks/ringing_probe.py``). The
+    ``"conservative"`` spring (energy ``k_t s^2 / 2``, ``s = delta^(1/4) xi``) balances
+    the work it did with the energy it still stores, and gains nothing."""
+    from jaxdem.engine.contact import tangential_force
+
+    k_t, dt, u, n = 0.1 * K, 1e-6, 1e-4, 20000
+    lo, hi = 2e-3, 4e-3
+    v = u / (n * dt)
+    big = 1e9  # normal force and mu: the Coulomb cap never acts
+
+    def leg(spring, speeds, overlaps):
+        def one(s, x):
+            f, s = tangential_force(s, x[0], x[1], big, 1.0, k_t, 0.0, big, dt, law)
+            return s, f * x[0] * dt  # force on the body times its tangential displacement
+        spring, work = jax.lax.scan(one, spring, jnp.stack([speeds, overlaps], -1))
+        return spring, float(jnp.sum(work))
+
+    ones, still = jnp.ones(n), jnp.zeros(200)
+    spring, w1 = leg(jnp.asarray(0.0), v * ones, lo * ones)
+    spring, _ = leg(spring, still, jnp.linspace(lo, hi, 200))
+    spring, w2 = leg(spring, -v * ones, hi * ones)
+    spring, _ = leg(spring, still, jnp.linspace(hi, lo, 200))
+    work = w1 + w2
+    taken = 0.5 * k_t * math.sqrt(lo) * u**2  # the work of the first leg, by hand
+    assert w1 == pytest.approx(-taken, rel=1e-3)
+    if law == "elongation":
+        assert float(spring) == pytest.approx(0.0, abs=1e-12)
+        assert work == pytest.approx(taken * (math.sqrt(hi / lo) - 1.0), rel=1e-2)
+    else:
+        stored = 0.5 * k_t * float(spring) ** 2
+        assert abs(work + stored) < 1e-3 * taken, (work, stored, taken)  # quadrature: ~1/n
+        assert work <= 0.0

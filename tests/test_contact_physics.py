@@ -267,11 +267,12 @@ def run_with_rebuilds(sim, n_chunks, chunk, tamper=None, settle=0.0):
     return np.array(pos), np.array(vel)
 
 
-def incline_rod(theta, n_rods=1, stopper=False, shift=0.5):
+def incline_rod(theta, n_rods=1, stopper=False, shift=0.5, spring="conservative"):
     """Rods flat on a wall through the origin tilted by ``theta`` (rising to the right).
 
     ``n_rods = 2``: a second rod lies on the first, shifted ``shift`` w uphill; with
     ``stopper`` a wall perpendicular to the incline holds the lower rod at its lower end.
+    ``spring``: the tangential spring's law (``Scene.tangential_spring``).
     """
     c, s = math.cos(theta), math.sin(theta)
     t, nrm = np.array([c, s]), np.array([-s, c])
@@ -286,7 +287,8 @@ def incline_rod(theta, n_rods=1, stopper=False, shift=0.5):
         foot = pos[0] - (A + 1.0) * t
         walls.append(Wall(tuple(foot - 0.5 * nrm), tuple(foot + 6 * nrm)))
     dt = resting_dt(d1)
-    sim = prepare_configuration(BASE, pos, [theta] * n_rods, walls=walls, dt=dt, extent=120.0)
+    sim = prepare_configuration(BASE.replace(tangential_spring=spring), pos, [theta] * n_rods,
+                                walls=walls, dt=dt, extent=120.0)
     return sim, dt, t
 
 
@@ -352,8 +354,8 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     rod-rod spring (carried across rebuilds by neighbour identity) holds it at
     0.9 x the friction angle; above it, it slides at ``g (sin - mu cos)``.
 
-    The resting stack is prepared at rest with ten times the damping (see the
-    xfail test below for why), then runs with the paper's damping.
+    The resting stack is prepared at rest with ten times the damping (it starts out
+    of equilibrium: see the kicked test below), then runs with the paper's damping.
     """
     theta = factor * FRICTION_ANGLE
     sim, dt, t = incline_rod(theta, n_rods=2, stopper=True, shift=0.25)
@@ -373,7 +375,7 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
         _, vel = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK)
         a_rel = -sliding_acceleration(along(vel[:, 1] - vel[:, 0], t), dt, REBUILD_CHUNK)
         print(f"\n[measured] rod on rod on incline 1.1: {a_rel:.3f} vs {acc:.3f} w/s^2")
-        # The sliding stack chatters (see the xfail test below): its rocking lowers the
+        # The sliding stack chatters (see the kicked test below): its rocking lowers the
         # mean friction by an amount that depends on round-off (measured +4 % and +15 %
         # of acc with XLA's two CPU code generators; a single rod slides within 1 %).
         # What must hold whatever the chatter: friction never exceeds mu N, so the
@@ -398,18 +400,26 @@ def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
     assert np.max(np.abs(pos_c - pos_c[0])) > 10 * CREEP
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a property of the contact model, not of the bookkeeping: a rod on a rod shifted 0.25 w, "
-    "started with equal overlaps at supports 1.0 w and 0.75 w from its centre (not in "
-    "equilibrium, so it is kicked into rocking), slides and chatters at ~0.3 w/s at 0.9 x the "
-    "friction angle: the rocking of nearly elastic contacts (e = 0.99) lifts a support, which "
-    "forgets its spring, so the mean friction stays below the slope's pull. The same at dt / 4, "
-    "with 10 x the tangential damping, and with a constant tangential stiffness; the centred "
-    "stack (test above) and the stack prepared at rest come to rest"))
-def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest():
-    sim, dt, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.25)
+@pytest.mark.parametrize("spring", ["conservative", "elongation"])
+def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest(spring):
+    """A rod on a rod shifted 0.25 w, started with equal overlaps at supports 1.0 w and
+    0.75 w from its centre (not in equilibrium, so it is kicked into rocking), on the
+    incline at 0.9 x the friction angle, with forced rebuilds: with the conservative
+    tangential spring it comes to rest. The control is the elongation spring
+    (``dxi/dt = v_t``, stiffness ``k_t sqrt(delta)``): the rocking of nearly elastic
+    contacts (e = 0.99) presses and releases the supports while their springs are
+    stretched, each cycle gives energy back (``test_conservation``'s press-and-slide
+    loop), and the stack chatters down the slope (measured: 0.013 w over the run,
+    against 8e-8 w; with that spring this test was a strict xfail)."""
+    sim, dt, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.25,
+                             spring=spring)
     pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
-    assert np.max(np.abs(pos - pos[0])) < 1e-6
+    creep = np.max(np.abs(pos - pos[0]))
+    print(f"\n[measured] kicked rod on rod, {spring} spring: creep {creep:.2e} w")
+    if spring == "conservative":
+        assert creep < 1e-6
+    else:
+        assert creep > 1e-3
 
 
 # ------------------------------------------------------------------ 5. cohesion

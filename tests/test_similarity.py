@@ -45,10 +45,10 @@ def test_softened_contact_keeps_the_papers_restitution(aspect, target):
 def test_softened_contact_keeps_the_tangential_restitution_of_slow_impacts():
     """Oblique impacts keep ``e_t`` while the overlap is small against the grain.
 
-    At 0.1 m/s (30 degrees, rod onto the floor) paper and softened agree to 0.2 %;
-    at 1 m/s the softened contact's deeper overlap (its tip turns further during
-    the longer contact) gives e_t 0.250 against 0.244: the similarity is exact for
-    the force law, not for the geometry. The README's table has both.
+    At 0.1 m/s (30 degrees, rod onto the floor) paper and softened agree within 1 %;
+    at 1 m/s tip to tip the softened contact's deeper overlap (its tip turns further
+    during the longer contact) gives a lower e_t: the similarity is exact for the
+    force law, not for the geometry. The README's table has both.
     """
     paper = Scene(aspect_ratio=3.0, dtype="float64")
     angle = math.radians(30.0)

@@ -167,7 +167,8 @@ def test_every_point_equals_the_point_run_alone(tiny, straight):
 def test_every_point_of_the_shipped_tiny_grid_ends_relaxed(tmp_path):
     """sweeps/tiny.toml as shipped (quench x 3, 0.4 s allowed, float64): every point
     relaxed, and static when measured again from the result: kinetic energy below the
-    threshold and the largest net force below 1e-2 m g (measured 6.4e-3 to 9.7e-3)."""
+    threshold and the largest net force without the dashpots below 1e-2 m g (the
+    step's test, computed again from the result on a fresh neighbour list)."""
     sweep = load_sweep(TINY)
     out = str(tmp_path / "shipped.h5")
     run_sweep(sweep, out, progress=False)

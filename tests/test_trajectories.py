@@ -2,7 +2,9 @@
 
 ``tests/data/trajectories.npz`` holds the states of the scenes of
 ``tests/trajectory_scenes.py`` after their steps, written by the engine before
-the speed work (commit 31ee2df). Changes made for speed must leave the physics
+the speed work (commit 31ee2df) and re-written at the two changes of physics since
+(the cohesion switch's debt, the conservative tangential spring; the module
+``trajectory_scenes`` says by how much each moved them). Changes made for speed must leave the physics
 alone: positions within 1e-9 w after the run (round-off of float64, grown by
 the contacts over 1,000-3,000 steps), and the same contacts and rebuilds.
 """

@@ -11,7 +11,12 @@ leaves the other two bit for bit):
     PYTHONPATH=<old checkout> python tests/trajectory_scenes.py tests/data/trajectories.npz
 
 and ``python tests/trajectory_scenes.py --compare tests/data/trajectories.npz``
-prints how far this engine's states are from those.
+prints how far this engine's states are from those (``... --compare FILE
+tangential_spring=elongation``: with that Scene field changed). Re-written a second
+time when the tangential spring became conservative (``Scene.tangential_spring``): with
+``tangential_spring=elongation`` this engine reproduces the states written before
+to round-off (3.9e-11 w); the conservative spring moves the ``cohesive`` scene by
+0.03 w in 1,000 steps, the other two by 2-5e-4 w.
 
 - ``cohesive``: a disturbed brick stack of d = 3 rods in a box, Bo_g = 1e4
   (pair-shared cohesion), friction: contacts open, close and change slots;
@@ -60,26 +65,27 @@ def _configuration(scene, n, rows, speed, spin, seed, drift=(0.0, 0.0)):
                                     walls=box_walls(scene, top), extent=max(top, width) + 2.0)
 
 
-def simulation(name):
+def simulation(name, **changes):
+    """The scene ``name``, with the Scene fields ``changes`` (none: as in the reference)."""
     if name == "cohesive":
         scene = jd.Scene(aspect_ratio=3.0, bond_number=1e4, cohesion_sharing="pair",
-                         box_width_factor=5.0, dtype="float64", seed=1)
+                         box_width_factor=5.0, dtype="float64", seed=1, **changes)
         return _configuration(scene, 16, 4, 0.02, 5.0, 1)
     if name == "deposition":
         soft = jd.preset_scene("fast", bond_number=0.0)
         scene = jd.preset_scene("fast", aspect_ratio=2.0, n_grains=40, bond_number=1e4,
-                                k_n=soft.k_n, gamma_t=soft.gamma_t)
+                                k_n=soft.k_n, gamma_t=soft.gamma_t, **changes)
         return jd.prepare_deposition(scene)
     if name == "walls":
         scene = jd.Scene(aspect_ratio=10.0, box_width_factor=3.0, integrator="gear",
-                         dtype="float64", seed=2)
+                         dtype="float64", seed=2, **changes)
         return _configuration(scene, 6, 3, 0.02, 2.0, 2, drift=(0.05, -0.05))
     raise ValueError(name)
 
 
-def run(name):
+def run(name, **changes):
     """The scene's state after ``STEPS[name]`` steps, as numpy arrays."""
-    runner = jd.Runner.from_simulation(simulation(name), chunk_steps=500)
+    runner = jd.Runner.from_simulation(simulation(name, **changes), chunk_steps=500)
     runner.advance(STEPS[name])
     g = runner.state.grains
     return {"position": np.asarray(g.position[0]), "angle": np.asarray(g.angle[0]),
@@ -98,10 +104,10 @@ def main(path):
     np.savez_compressed(path, **out)
 
 
-def compare(path):
+def compare(path, **changes):
     reference = np.load(path)
     for name in STEPS:
-        now = run(name)
+        now = run(name, **changes)
         act = reference[f"{name}/active"]
         diff = {k: float(np.max(np.abs(now[k][act] - reference[f"{name}/{k}"][act])))
                 for k in ("position", "angle", "velocity", "angular_velocity")}
@@ -111,4 +117,8 @@ def compare(path):
 
 
 if __name__ == "__main__":
-    compare(sys.argv[2]) if sys.argv[1] == "--compare" else main(sys.argv[1])
+    if sys.argv[1] == "--compare":
+        # --compare FILE [FIELD=VALUE ...]: e.g. tangential_spring=elongation
+        compare(sys.argv[2], **dict(a.split("=", 1) for a in sys.argv[3:]))
+    else:
+        main(sys.argv[1])

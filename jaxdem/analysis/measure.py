@@ -28,7 +28,7 @@ coordination_hist          (B, nc)      fraction of grains with 0 .. nc-1 contac
 load_balance               (B,)         (bottom load + side-wall friction) / weight
 bottom_load_fraction       (B,)         bottom load / weight
 wall_friction_fraction     (B,)         side-wall vertical force / weight
-force_residual             (B,)         max over grains of ``|F_net| / (m g)`` (relaxed: < 1e-2)
+force_residual             (B,)         max over grains of ``|F_net| / (m g)``, the dashpots left out as in the relaxation test (relaxed: < 1e-2)
 kinetic_energy_ratio       (B,)         mean kinetic energy / its largest value (relaxed: < threshold)
 max_torque_residual        (B,)         max of ``|T| / (m g L / 2)``, ``T = -A (s_xy - s_yx)``
 stress_asymmetry           (B,)         ``sum A |s_xy - s_yx| / sum A |sigma|_F``

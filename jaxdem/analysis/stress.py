@@ -39,7 +39,7 @@ class LoadBalance(NamedTuple):
     bottom_load: jnp.ndarray  # () upward force of the horizontal walls on the grains
     side_friction: jnp.ndarray  # () upward force of the vertical walls on the grains
     weight: jnp.ndarray  # () total weight of the active grains
-    force_residual: jnp.ndarray  # (N,) |net force incl. gravity| / (m g), 0 if inactive
+    force_residual: jnp.ndarray  # (N,) |net force without dashpots, gravity incl.| / (m g), 0 if inactive
     torque_residual: jnp.ndarray  # (N,) |contact torque| / (m g L / 2), 0 if inactive
 
 
@@ -195,8 +195,10 @@ def load_balance(model: Model, params: Params, grains: Grains, pair: ContactForc
         per_entry = jnp.sum(jnp.where(c.touching, f, 0.0), axis=2)
         return on_grains(c, per_entry, -per_entry)
 
-    fx = total(pair, pair.fx) + total(wall, wall.fx)
-    fy = total(pair, pair.fy) + total(wall, wall.fy) - grains.mass * g
+    # the residual is the relaxation's test (jaxdem.engine.step.force_residual): the
+    # force without the dashpots, what holds the grain at rest
+    fx = total(pair, pair.static_fx) + total(wall, wall.static_fx)
+    fy = total(pair, pair.static_fy) + total(wall, wall.static_fy) - grains.mass * g
     moment = contact_moment(grains.position, pair, wall)
     torque = moment[:, 0, 1] - moment[:, 1, 0]
     mg = grains.mass * g

@@ -34,30 +34,63 @@ def hertz_normal_force(overlap, normal_velocity, m_eff, k_n, gamma_n):
     return jnp.where(overlap > 0, jnp.maximum(force, 0.0), 0.0)
 
 
+TANGENTIAL_SPRINGS = ("conservative", "elongation")
+
+
+def spring_root(overlap, law: str = "conservative"):
+    """The factor ``r(delta)`` of the tangential force ``F_t = -k_t r(delta) s`` on the
+    stored spring ``s``: ``delta^(1/4)`` for ``"conservative"`` (``s = delta^(1/4) xi``
+    [w^(5/4)]), ``sqrt(delta)`` for ``"elongation"`` (``s = xi`` [w]); 0 where
+    ``delta <= 0``."""
+    root = _safe_sqrt(overlap)
+    return _safe_sqrt(root) if law == "conservative" else root
+
+
 def tangential_force(spring, tangential_velocity, overlap, normal_force, m_eff,
-                     k_t, gamma_t, mu, dt):
+                     k_t, gamma_t, mu, dt, law: str = "conservative"):
     """Elastic tangential spring with viscous damping and Coulomb cap.
 
-    The spring elongation ``xi`` grows as ``dxi/dt = v_t`` while the contact
-    touches and is forgotten when it opens. The spring stiffness is
-    ``k_t sqrt(delta)`` (``k_t / k_n`` fixed, so tangential and normal contact
-    stiffnesses keep their ratio). When the trial force exceeds ``mu F_n`` the
-    force is capped and the spring reset to the value that gives the cap.
+    The tangential stiffness is ``k_t sqrt(delta)`` (``k_t / k_n`` fixed, so
+    tangential and normal contact stiffnesses keep their ratio): the force is
+    ``F_t = -k_t sqrt(delta) xi`` with ``xi`` the spring's elongation. The spring
+    starts at 0 when the contact opens and is forgotten when it closes. When the
+    trial force exceeds ``mu F_n`` the force is capped and the spring reset to the
+    value that gives the cap.
+
+    How ``xi`` follows the motion is the ``law``:
+
+    - ``"elongation"``: ``dxi/dt = v_t`` (the spring of the paper's text). With a
+      stiffness that grows with the overlap this law is not conservative: loading
+      the contact along the normal while the spring is stretched stores
+      ``k_t xi^2 d(sqrt(delta)) / 2`` in it that no force paid for, and the spring
+      gives it back to the grains. Measured in a strongly cohesive pile at the
+      paper's contact (``benchmarks/ringing_probe.py``) this keeps the pile moving.
+    - ``"conservative"`` (default): the stored variable is ``s = delta^(1/4) xi``
+      and ``ds/dt = delta^(1/4) v_t``, the force ``-k_t delta^(1/4) s`` (the same
+      force as ``"elongation"`` at constant overlap). The spring's energy is
+      ``k_t s^2 / 2`` and changes only by the work of the tangential force,
+      ``dE = -F_t v_t dt``: a change of overlap at a fixed ``s`` does no work and
+      stores none, so no loop of normal and tangential motion gains energy.
+      Equivalently ``dxi/dt = v_t - xi (d delta / dt) / (4 delta)``.
 
     Args:
-        spring: ``xi`` at the start of the step [w].
+        spring: ``s`` at the start of the step (``xi`` [w] for ``"elongation"``,
+            ``delta^(1/4) xi`` [w^(5/4)] for ``"conservative"``).
         tangential_velocity: ``v_t`` [w/s] along the contact tangent.
         overlap: ``delta`` [w].
         normal_force: repulsive normal force magnitude.
         m_eff: reduced mass [kg].
         k_t, gamma_t, mu: tangential stiffness, damping rate [1/s], friction.
         dt: time step [s].
+        law: ``"conservative"`` or ``"elongation"`` (static).
     Returns:
-        ``(force, spring)``: tangential force along the tangent and the new ``xi``.
+        ``(force, spring)``: tangential force along the tangent and the new ``s``.
     """
     touching = overlap > 0
-    stiffness = k_t * _safe_sqrt(overlap)
-    xi = spring + tangential_velocity * dt
+    root = spring_root(overlap, law)
+    stiffness = k_t * root
+    rate = tangential_velocity * root if law == "conservative" else tangential_velocity
+    xi = spring + rate * dt
     damping = gamma_t * m_eff * tangential_velocity
     trial = -stiffness * xi - damping
     cap = mu * normal_force
@@ -68,19 +101,20 @@ def tangential_force(spring, tangential_velocity, overlap, normal_force, m_eff,
     return jnp.where(touching, force, 0.0), jnp.where(touching, xi, 0.0)
 
 
-def resting_force(overlap, spring, k_n, k_t, mu):
+def resting_force(overlap, spring, k_n, k_t, mu, law: str = "conservative"):
     """Normal and tangential force of a contact point without its dashpots.
 
     What the contact would push with at rest: the Hertz spring ``k_n delta^1.5``
-    and the tangential spring ``-k_t sqrt(delta) xi`` within its Coulomb bound
+    and the tangential spring ``-k_t r(delta) s`` (:func:`spring_root`, ``law``) within its Coulomb bound
     ``mu`` times that (``mu = 0``: no friction). Summed with cohesion and weight
     this is the force test of relaxation: with the dashpots counted, a grain
     creeping through a heavily damped (quenched) contact is held by its damping
     forces and looks balanced.
 
     Args:
-        overlap: ``delta`` [w]; spring: ``xi`` [w] (after the step's update).
+        overlap: ``delta`` [w]; spring: ``s`` (after the step's update).
         k_n, k_t: normal and tangential stiffness; mu: friction coefficient.
+        law: the tangential spring's law (:func:`tangential_force`).
     Returns:
         ``(normal, tangential)``, both 0 where the contact does not touch.
     """
@@ -88,7 +122,7 @@ def resting_force(overlap, spring, k_n, k_t, mu):
     root = _safe_sqrt(d)  # no infinite derivative at d = 0 in a gradient
     normal = jnp.where(overlap > 0, k_n * d * root, 0.0)
     cap = mu * normal
-    tangential = jnp.clip(-k_t * root * spring, -cap, cap)
+    tangential = jnp.clip(-k_t * spring_root(overlap, law) * spring, -cap, cap)
     return normal, jnp.where(overlap > 0, tangential, 0.0)
 
 

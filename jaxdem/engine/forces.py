@@ -165,7 +165,7 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
         gamma_t = params.gamma_t if model.damping else 0.0
         spring = _inherit_springs(spring, touching, g, bi.r + bj.r)
         f_t, spring = tangential_force(spring, v_t, overlap, f_n, m, params.k_t, gamma_t,
-                                       params.mu, params.dt)
+                                       params.mu, params.dt, model.tangential_spring)
     else:
         f_t = jnp.zeros_like(f_n)
     f_n = f_n * weights
@@ -186,7 +186,7 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     fy = f_n * g.ny + f_t * g.nx
     # what the slot pushes with at rest (the relaxation's force test, SystemForces.static_force)
     s_n, s_t = resting_force(overlap, spring, params.k_n, params.k_t,
-                             params.mu if model.friction else 0.0)
+                             params.mu if model.friction else 0.0, model.tangential_spring)
     s_n = s_n * weights - (pull if model.cohesion else 0.0)
     s_t = s_t * weights
     crossing = segments_cross(bi, bj) & valid

@@ -155,6 +155,7 @@ def _static_model(scene: Scene, n_slots, n_walls, cell_size, top, deposition, gr
         cell_capacity=_cell_capacity(cell_size, scene.grain_area), grid_shape=(nx, ny),
         n_walls=n_walls, integrator=scene.integrator, cohesion=scene.bond_number > 0,
         cohesion_sharing=scene.cohesion_sharing,
+        tangential_spring=scene.tangential_spring,
         friction=scene.mu > 0 and scene.kt_over_kn > 0,
         damping=scene.gamma_t > 0 and scene.gamma_n_over_gamma_t > 0,
         gravity=gravity and scene.gravity > 0, deposition=deposition, insertion=scene.insertion,
@@ -205,7 +206,7 @@ def _deposition_state(scene: Scene, model: Model, params: Params) -> Simulation:
     return Simulation(model, params, _initial_state(model, grains, scene.seed, dtype))
 
 
-STATIC_FIELDS = ("integrator", "dtype", "insertion", "cohesion_sharing")
+STATIC_FIELDS = ("integrator", "dtype", "insertion", "cohesion_sharing", "tangential_spring")
 
 
 def prepare_depositions(scenes: Sequence[Scene]) -> Simulation:

@@ -43,9 +43,9 @@ FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
 # what the fast protocol adds where grains cohere (Bo_g > 0): the quench at the latest
 # 0.05 s after every grain has landed (Feed.landed_step), with Cundall's local damping 0.7
 # beside the contact damping. Measured on 40 rods, d = 10, Bo_g = 1e4, the paper's contact,
-# three seeds (benchmarks/cohesive_relaxation.py): static 2 of 3 against 0 of 3 with the
-# contact quench alone, 30,000 and 286,000 steps after the quench started; S and z of the
-# static piles within 0.01 of the contact quench's (README, Protocols). quench_after counted
+# three seeds (benchmarks/cohesive_relaxation.py): static 3 of 3 (217,000-436,000 steps
+# after the quench started) against 0 of 3 with the contact quench alone (0.10-0.22 m g at
+# the limit); with the elongation spring of before, 2 of 3 (README, Protocols). quench_after counted
 # before from the feed's end plus the longest fall from the insertion band: 0.40 s in a
 # tall box of 300 rods at d = 10, which put the trigger after the 0.4 s allowance.
 COHESIVE_QUENCH = dict(quench_after=0.05, quench_local_damping=0.7)

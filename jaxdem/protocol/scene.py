@@ -26,6 +26,7 @@ class ConfigError(ValueError):
 INTEGRATORS = ("verlet", "gear")
 INSERTIONS = ("top", "surface", "fall")
 COHESION_SHARING = ("pair", "contact")
+TANGENTIAL_SPRINGS = ("conservative", "elongation")  # jaxdem.engine.contact
 DTYPES = ("float32", "float64")
 
 
@@ -41,6 +42,11 @@ class Scene:
         density: areal density [kg/m^2].
         k_n: Hertz normal stiffness [N/m^1.5], ``F = k_n delta^1.5``.
         kt_over_kn: tangential stiffness ratio; ``F_t = -kt_over_kn k_n sqrt(delta) xi``.
+        tangential_spring: how the spring's elongation ``xi`` follows the motion:
+            ``"conservative"`` (the spring's energy changes only by the tangential
+            force's work) or ``"elongation"`` (``dxi/dt = v_t``: gains energy when the
+            overlap grows under a stretched spring); see
+            :func:`jaxdem.engine.contact.tangential_force`.
         gamma_t: tangential damping [1/s], ``F = -gamma_t m_eff v_t``.
         gamma_n_over_gamma_t: normal damping ratio.
         mu: Coulomb friction coefficient, grain-grain and grain-wall.
@@ -117,6 +123,7 @@ class Scene:
     density: float = 4e-6
     k_n: float = 1e3
     kt_over_kn: float = 0.1
+    tangential_spring: str = "conservative"
     gamma_t: float = 1e2
     gamma_n_over_gamma_t: float = 3.0
     mu: float = 0.5
@@ -271,6 +278,8 @@ def _validate(s: Scene):
              f"box_width_factor: box narrower than a grain ({s.box_width_factor} x d)")
     _require(s.integrator in INTEGRATORS, f"integrator: must be one of {INTEGRATORS}, got {s.integrator!r}")
     _require(s.insertion in INSERTIONS, f"insertion: must be one of {INSERTIONS}, got {s.insertion!r}")
+    _require(s.tangential_spring in TANGENTIAL_SPRINGS,
+             f"tangential_spring: must be one of {TANGENTIAL_SPRINGS}, got {s.tangential_spring!r}")
     _require(s.cohesion_sharing in COHESION_SHARING,
              f"cohesion_sharing: must be one of {COHESION_SHARING}, got {s.cohesion_sharing!r}")
     _require(s.dtype in DTYPES, f"dtype: must be one of {DTYPES}, got {s.dtype!r}")

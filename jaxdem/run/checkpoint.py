@@ -194,9 +194,15 @@ def save(path: str, runner, config, frames=None) -> None:
             np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
 
 
+# static model fields added after checkpoints were first written, and the value of the
+# engine that wrote them: its springs hold the elongation xi, not s = delta^(1/4) xi
+MODEL_UPGRADES = {"tangential_spring": "elongation"}
+
+
 def _model_from(fields: dict):
     from ..engine.state import Model
 
+    fields = {**MODEL_UPGRADES, **fields}
     known = {f.name for f in dataclasses.fields(Model)}
     unknown = set(fields) - known
     if unknown:
