@@ -39,7 +39,7 @@ class LoadBalance(NamedTuple):
     bottom_load: jnp.ndarray  # () upward force of the horizontal walls on the grains
     side_friction: jnp.ndarray  # () upward force of the vertical walls on the grains
     weight: jnp.ndarray  # () total weight of the active grains
-    force_residual: jnp.ndarray  # (N,) |net force without dashpots, gravity incl.| / (m g), 0 if inactive
+    force_residual: jnp.ndarray  # (N,) |net force, no dashpots| / (m g), 0 if inactive
     torque_residual: jnp.ndarray  # (N,) |contact torque| / (m g L / 2), 0 if inactive
 
 

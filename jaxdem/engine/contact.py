@@ -34,9 +34,6 @@ def hertz_normal_force(overlap, normal_velocity, m_eff, k_n, gamma_n):
     return jnp.where(overlap > 0, jnp.maximum(force, 0.0), 0.0)
 
 
-TANGENTIAL_SPRINGS = ("conservative", "elongation")
-
-
 def spring_root(overlap, law: str = "conservative"):
     """The factor ``r(delta)`` of the tangential force ``F_t = -k_t r(delta) s`` on the
     stored spring ``s``: ``delta^(1/4)`` for ``"conservative"`` (``s = delta^(1/4) xi``
@@ -53,9 +50,9 @@ def tangential_force(spring, tangential_velocity, overlap, normal_force, m_eff,
     The tangential stiffness is ``k_t sqrt(delta)`` (``k_t / k_n`` fixed, so
     tangential and normal contact stiffnesses keep their ratio): the force is
     ``F_t = -k_t sqrt(delta) xi`` with ``xi`` the spring's elongation. The spring
-    starts at 0 when the contact opens and is forgotten when it closes. When the
-    trial force exceeds ``mu F_n`` the force is capped and the spring reset to the
-    value that gives the cap.
+    starts at 0 when the contact forms and is forgotten when the grains part. When
+    the trial force exceeds ``mu F_n`` the force is capped and the spring reset to
+    the value that gives the cap.
 
     How ``xi`` follows the motion is the ``law``:
 
@@ -105,11 +102,11 @@ def resting_force(overlap, spring, k_n, k_t, mu, law: str = "conservative"):
     """Normal and tangential force of a contact point without its dashpots.
 
     What the contact would push with at rest: the Hertz spring ``k_n delta^1.5``
-    and the tangential spring ``-k_t r(delta) s`` (:func:`spring_root`, ``law``) within its Coulomb bound
-    ``mu`` times that (``mu = 0``: no friction). Summed with cohesion and weight
-    this is the force test of relaxation: with the dashpots counted, a grain
-    creeping through a heavily damped (quenched) contact is held by its damping
-    forces and looks balanced.
+    and the tangential spring ``-k_t r(delta) s`` (:func:`spring_root`, ``law``)
+    within its Coulomb bound ``mu`` times that (``mu = 0``: no friction). Summed
+    with cohesion and weight this is the force test of relaxation: with the
+    dashpots counted, a grain creeping through a heavily damped (quenched) contact
+    is held by its damping forces and looks balanced.
 
     Args:
         overlap: ``delta`` [w]; spring: ``s`` (after the step's update).

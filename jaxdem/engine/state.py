@@ -118,7 +118,7 @@ class Contacts:
 
     neighbors: jnp.ndarray  # (N, K) int32: grain j > i (half list), wall N + w, N + n_w empty
     mirror: jnp.ndarray  # (N, K) int32: flat entries i * K + k naming grain j as partner, N K empty
-    pair_spring: jnp.ndarray  # (N, K, 4) tangential spring s per contact slot (contact.tangential_force)
+    pair_spring: jnp.ndarray  # (N, K, 4) tangential spring s per slot (contact.tangential_force)
     pair_energy: jnp.ndarray  # (N, K) cohesive energy + switch debt, last step [kg w^2/s^2]; NaN unknown
     pair_load: jnp.ndarray  # (N, K, 4) cohesive force on i (x, y), torques on i and j, last step
     pairs: jnp.ndarray  # (P,) int32: flat entries i * K + k in use, row-major, N K unused

@@ -26,7 +26,7 @@ class ConfigError(ValueError):
 INTEGRATORS = ("verlet", "gear")
 INSERTIONS = ("top", "surface", "fall")
 COHESION_SHARING = ("pair", "contact")
-TANGENTIAL_SPRINGS = ("conservative", "elongation")  # jaxdem.engine.contact
+TANGENTIAL_SPRINGS = ("conservative", "elongation")  # jaxdem.engine.contact.tangential_force
 DTYPES = ("float32", "float64")
 
 
@@ -279,7 +279,8 @@ def _validate(s: Scene):
     _require(s.integrator in INTEGRATORS, f"integrator: must be one of {INTEGRATORS}, got {s.integrator!r}")
     _require(s.insertion in INSERTIONS, f"insertion: must be one of {INSERTIONS}, got {s.insertion!r}")
     _require(s.tangential_spring in TANGENTIAL_SPRINGS,
-             f"tangential_spring: must be one of {TANGENTIAL_SPRINGS}, got {s.tangential_spring!r}")
+             f"tangential_spring: must be one of {TANGENTIAL_SPRINGS}, "
+             f"got {s.tangential_spring!r}")
     _require(s.cohesion_sharing in COHESION_SHARING,
              f"cohesion_sharing: must be one of {COHESION_SHARING}, got {s.cohesion_sharing!r}")
     _require(s.dtype in DTYPES, f"dtype: must be one of {DTYPES}, got {s.dtype!r}")
