@@ -122,6 +122,8 @@ ROWS = {
                          _paper(tangential_spring="conservative", **LOCAL)),
     "fast-cons": ("fast with the conservative tangential spring (the fast protocol without "
                   "cohesion)", _fast(tangential_spring="conservative")),
+    "paper-local-cons-dt10": ("paper-local-cons at dt = t_c / 10 (twice the paper's step)",
+                              _paper(tangential_spring="conservative", dt_fraction=10.0, **LOCAL)),
 }
 
 

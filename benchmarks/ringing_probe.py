@@ -23,6 +23,8 @@ xi`` (the same forces at that instant).
     python benchmarks/ringing_probe.py [--seed 0] [--after 0.05] [--window 0.03]
     python benchmarks/ringing_probe.py --after 0.4 --window 0.05 \
         --variants "as is,conservative spring,dt / 2,k_t / 10"   # the README's table
+    python benchmarks/ringing_probe.py --law conservative --after 0.4 --window 0.03 \
+        --variants "no dashpots,no dashpots at dt / 2,no dashpots at dt / 4"
 """
 
 from __future__ import annotations
@@ -86,6 +88,13 @@ VARIANTS = {
     "k_t / 10": {"k_t": 0.1},
     "gamma_t x 10": {"gamma_t": 10.0},
     "gamma_n x 10": {"gamma_n": 10.0},
+    # without dashpots E may change only by Coulomb slip (a loss) and the integration
+    # error; without friction too, only by the integration error (and any
+    # non-conservative part of the slot weights)
+    "no dashpots": {"gamma_n": 0.0, "gamma_t": 0.0},
+    "no dashpots or friction": {"gamma_n": 0.0, "gamma_t": 0.0, "mu": 0.0},
+    "no dashpots at dt / 2": {"gamma_n": 0.0, "gamma_t": 0.0, "dt": 0.5},
+    "no dashpots at dt / 4": {"gamma_n": 0.0, "gamma_t": 0.0, "dt": 0.25},
 }
 
 
