@@ -31,6 +31,7 @@ from jaxdem.engine import deposition, forces, geometry, integrators, pairs  # no
 from jaxdem.engine.cohesion import cohesion_impulse, switch_impulse  # noqa: E402
 from jaxdem.engine.contact import hertz_normal_force, tangential_force  # noqa: E402
 from jaxdem.engine.neighbors import build  # noqa: E402
+from jaxdem.run.runner import index  # noqa: E402
 from jaxdem.engine.step import _checks, force_residual, make_batched_step, make_step  # noqa: E402
 
 
@@ -136,7 +137,7 @@ def _scan(fn, steps):
 def parts(runner, steps):
     """``{name: (jitted fn, argument)}`` for every timed part."""
     model = runner.model
-    params, state = jd.runner.index(runner.params, 0), jd.runner.index(runner.state, 0)
+    params, state = index(runner.params, 0), index(runner.state, 0)
     contacts, grains = state.contacts, state.grains
     out = {name: (_scan(fn, steps), grains) for name, fn in _stages(model, params, contacts).items()}
     f_end = forces.system_forces(model, params, grains, contacts)

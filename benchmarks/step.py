@@ -45,6 +45,7 @@ def run_one(n: int, d: float, steps: int, repeats: int, dtype: str = "float32",
     import jaxdem as jd
     from jaxdem.engine.forces import system_forces
     from jaxdem.protocol.model import box_walls
+    from jaxdem.run.runner import index
     from packings import brick_packing
 
     pos, angle, width = brick_packing(n, d)
@@ -65,8 +66,8 @@ def run_one(n: int, d: float, steps: int, repeats: int, dtype: str = "float32",
         best_full = min(best_full, time.perf_counter() - t0)
 
     model = runner.model
-    params = jd.runner.index(runner.params, 0)
-    state = jd.runner.index(runner.state, 0)
+    params = index(runner.params, 0)
+    state = index(runner.state, 0)
 
     @jax.jit
     def bare(grains):
