@@ -23,6 +23,7 @@ sys.path.insert(0, HERE)
 
 SCENES = {
     # name: (kind, N, d, Bo_g, warm-up steps)
+    "pile-120-coh": ("pile", 120, 2.0, 1e4, 200),
     "pile-1000": ("pile", 1000, 2.0, 0.0, 200),
     "pile-1000-coh": ("pile", 1000, 2.0, 1e4, 200),
     "pile-1000-d10": ("pile", 1000, 10.0, 0.0, 200),
