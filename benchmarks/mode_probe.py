@@ -43,7 +43,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ringing_probe import deposit
+from ringing_probe import deposit  # the sibling script (run from this folder's path)
 
 from jaxdem import Runner
 from jaxdem.engine.forces import list_forces, slot_velocities
@@ -55,7 +55,7 @@ from jaxdem.run.runner import index
 def slot_kinematics(model, params, state):
     """Per list slot ``(N, K, 4)``: overlap (``-inf`` where not live), ``v_n``, ``v_t``
     [w/s], speed of row i's material point and of the partner's at the contact [w/s],
-    dashpot power [kg w^2/s^3], pull, partner index ``(N, K)``."""
+    dashpot power [kg w^2/s^3], and the partner's index ``(N, K)`` (-1 where empty)."""
     g = state.grains
     c = list_forces(model, params, g, state.contacts)
     bodies = all_bodies(g, params)
@@ -74,7 +74,7 @@ def slot_kinematics(model, params, state):
     reach = params.cohesion_range if model.cohesion else 0.0
     w = pair_weights(geo, reach, bi.r + bj.r)
     lix, liy, ljx, ljy, v_n, v_t = slot_velocities(geo, bi, bj, vi, vj)
-    ex = lambda a: a[..., None]
+    ex = lambda a: a[..., None]  # noqa: E731
     speed_i = jnp.hypot(ex(vi[0]) - ex(vi[2]) * liy, ex(vi[1]) + ex(vi[2]) * lix)
     speed_j = jnp.hypot(ex(vj[0]) - ex(vj[2]) * ljy, ex(vj[1]) + ex(vj[2]) * ljx)
     m_eff = ex(1.0 / (inv_m[:n, None] + inv_m[j]))
