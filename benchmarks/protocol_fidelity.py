@@ -122,6 +122,9 @@ ROWS = {
                          _paper(tangential_spring="conservative", **LOCAL)),
     "fast-cons": ("fast with the conservative tangential spring (the fast protocol without "
                   "cohesion)", _fast(tangential_spring="conservative")),
+    "fast-local-cons": ("fast-cons with the cohesive quench of paper-local (0.05 s after all "
+                        "have landed, local damping 0.7)",
+                        _fast(tangential_spring="conservative", **LOCAL)),
     "paper-local-cons-dt10": ("paper-local-cons at dt = t_c / 10 (twice the paper's step)",
                               _paper(tangential_spring="conservative", dt_fraction=10.0, **LOCAL)),
 }
