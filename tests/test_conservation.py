@@ -294,7 +294,6 @@ def test_a_grain_still_falling_is_not_relaxed():
     assert int(s.step) - int(s.feed.feed_end_step) > 10
 
 
-
 @pytest.mark.parametrize("law", ["conservative", "elongation"])
 def test_a_press_and_slide_loop_of_the_tangential_spring(law):
     """One contact point, no damping, no slip: slide by ``u`` at the overlap ``delta_1``,
