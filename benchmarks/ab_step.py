@@ -29,6 +29,7 @@ SCENES = {
     "pile-1000-d10": ("pile", 1000, 10.0, 0.0, 200),
     "deposition-500": ("deposition", 500, 2.0, 0.0, 2000),
     "deposition-500-coh": ("deposition", 500, 2.0, 1e4, 2000),
+    "deposition-120-coh": ("deposition", 120, 2.0, 1e4, 2000),
 }
 
 

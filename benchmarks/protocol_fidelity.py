@@ -118,14 +118,15 @@ ROWS = {
                    "default since it was found to pump energy)",
                    _paper(tangential_spring="conservative")),
     "paper-local-cons": ("paper-local with the conservative tangential spring (the fast "
-                         "protocol at cohesive points)",
+                         "protocol at cohesive points until dt10 was adopted)",
                          _paper(tangential_spring="conservative", **LOCAL)),
     "fast-cons": ("fast with the conservative tangential spring (the fast protocol without "
                   "cohesion)", _fast(tangential_spring="conservative")),
     "fast-local-cons": ("fast-cons with the cohesive quench of paper-local (0.05 s after all "
                         "have landed, local damping 0.7)",
                         _fast(tangential_spring="conservative", **LOCAL)),
-    "paper-local-cons-dt10": ("paper-local-cons at dt = t_c / 10 (twice the paper's step)",
+    "paper-local-cons-dt10": ("paper-local-cons at dt = t_c / 10 (twice the paper's step; "
+                              "the fast protocol at cohesive points)",
                               _paper(tangential_spring="conservative", dt_fraction=10.0, **LOCAL)),
 }
 

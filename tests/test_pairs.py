@@ -120,6 +120,27 @@ def test_pair_list_grows_during_a_deposition():
                                np.asarray(b.grains.position)[act], rtol=0, atol=1e-9)
 
 
+def test_a_long_deposition_starts_with_one_entry_per_slot_and_grows_by_half_at_least():
+    """A long feed's pair list starts small (the step's cost is proportional to it),
+    a short one at half the list (fewer compilations than it would save); each overflow
+    grows it by 1.5x at least, never beyond the whole list. The deposition that grew it
+    lands its grains where one with the whole list does
+    (test_pair_list_grows_during_a_deposition)."""
+    model = prepare_deposition(LANDING).model
+    n, k = model.n_slots, model.capacity
+    assert pairs.capacity(model) == n * k // 2  # 8 grains, a few thousand steps
+    long_run = int(pairs.LONG_RUN)
+    assert pairs.feed_start(model, long_run) == min(n + pairs.MARGIN, n * k // 2)
+    big = prepare_deposition(LANDING.replace(n_grains=300, max_relax_time=1.0)).model
+    start = pairs.capacity(big)
+    assert start == big.n_slots + pairs.MARGIN < big.n_slots * big.capacity // 2
+    small = model.with_capacity(pair_capacity=40)
+    assert pairs.grown(small, 41) == max(pairs.sized(41), 60)
+    assert pairs.grown(small, 10) == 60  # a chunk that overflowed early: 1.5x
+    assert pairs.grown(small, 50) == pairs.sized(50) < n * k
+    assert pairs.grown(small, 10 * n * k) == n * k
+
+
 def test_checkpoint_without_the_pair_list_resumes(tmp_path):
     """A checkpoint from before the pair list (no leaves, no model field) loads with
     the list recomputed for the whole list's size and continues the same run."""

@@ -42,6 +42,8 @@ def test_fast_preset_keeps_the_papers_contact_where_grains_cohere(tmp_path):
         assert fast.box_width_factor == 8.0 and fast.quench_damping > 1.0
         # a cohesive pile rings on its bonds: its quench starts on time, with local damping
         assert fast.quench_after > 0 and fast.quench_local_damping > 0
+        # ... and twice the paper's step (the fidelity rows paper-local-cons and -dt10)
+        assert fast.dt_fraction == 10.0 and paper.dt_fraction == 20.0
         assert parse("--bond", str(bond)) == fast
     assert preset_scene("fast", bond_number=0.0).k_n == pytest.approx(paper.k_n / SOFTENING)
     assert preset_scene("fast", bond_number=0.0).quench_local_damping == 0.0

@@ -36,9 +36,41 @@ def capacity(model: Model) -> int:
     return model.pair_capacity or model.n_slots * model.capacity
 
 
+OVERFLOW_GROWTH = 1.5  # at least this factor on the capacity that overflowed
+FEED_START = 1  # a long deposition's first capacity: entries per grain slot (plus MARGIN)
+# entry-steps a small start must save to be worth its growths: one place costs ~0.8 us
+# per step (a settled 120-rod pile on one core), one growth ~8 s of compilation
+LONG_RUN = 1e8
+
+
 def sized(max_pairs: int) -> int:
     """A pair capacity for ``max_pairs`` occupied entries, with room to grow."""
     return int(math.ceil(GROWTH * max_pairs)) + MARGIN
+
+
+def grown(model: Model, max_pairs: int) -> int:
+    """The capacity after an overflow with ``max_pairs`` entries seen: :func:`sized`, and
+    at least ``OVERFLOW_GROWTH`` times the old one (a deposition's pile grows on, and
+    each new capacity is one more compilation), at most the whole list."""
+    grow = max(sized(max_pairs), math.ceil(OVERFLOW_GROWTH * capacity(model)))
+    return min(grow, model.n_slots * model.capacity)
+
+
+def feed_start(model: Model, steps: int) -> int:
+    """A deposition's first pair capacity, for a run of about ``steps`` steps.
+
+    The step's cost is proportional to ``P``, unused places included (a settled
+    120-rod pile steps 2.0x slower at 2 P, 3.5x at 4 P: ``benchmarks/README.md``),
+    and a box being fed holds few grains for most of the feed. A long run starts at
+    ``FEED_START`` places per grain slot and grows with the pile (:func:`grown`, one
+    compilation per growth); a short one (fewer than ``LONG_RUN`` entry-steps saved)
+    starts at half the ``(N, K)`` list, more than a settled pile of rods fills, and
+    rarely grows at all.
+    """
+    n, k = model.n_slots, model.capacity
+    half = n * k // 2
+    small = min(FEED_START * n + MARGIN, half)
+    return small if (half - small) * steps > LONG_RUN else half
 
 
 def compact(model: Model, neighbors):

@@ -29,6 +29,7 @@ from .scales import (OVERLAP_RULE, TimeStep, box_geometry,  # noqa: F401 (re-exp
                      check_precision, dynamic_overlap, feed_rate, float32_spacing,
                      grain_constants, relax_force, release_height, resting_overlap,
                      time_step, warn_unstable)
+from .presets import projection
 from .scene import ConfigError, Scene
 from .shapes import stadium_area, stadium_inertia
 from ..engine.state import Grains, Model, Params, SimState
@@ -194,9 +195,9 @@ def _deposition_parts(scene: Scene):
     cell = scene.aspect_ratio + scene.skin
     walls = box_walls(scene, top)
     model = _static_model(scene, scene.n_grains, len(walls), cell, top, deposition=True)
-    # half of the list's entries before anything is measured (a settled pile of
-    # rods fills about a third; the pair list grows on overflow)
-    model = model.with_capacity(pair_capacity=model.n_slots * model.capacity // 2)
+    # a long run's pair list starts at one entry per slot and grows with the pile
+    steps = projection(scene).steps
+    model = model.with_capacity(pair_capacity=pairs.feed_start(model, steps))
     return model, make_params(scene, walls, ts.dt, cell, band)
 
 

@@ -7,13 +7,14 @@ similarity rules (:func:`jaxdem.protocol.similarity.soften`: ``k_n = 20``
 N/m^1.5, damping rates divided by ``50^(2/5) = 4.78``, so the restitution of
 every impact is the paper's, 0.99+), and with cohesion the paper's contact
 itself (:func:`contact_softening`); in both, grains released at the top of the
-box as in the paper, a box 8 d wide instead of 20 d, a feed as fast as the room check allows, relaxation
+box as in the paper, a box 8 d wide instead of 20 d whose side walls do not attract
+grains, a feed as fast as the room check allows, relaxation
 to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
 settled) until the pile is static. A cohesive pile never meets the quench's kinetic
 threshold (its bonds ring), so with cohesion the quench starts 0.05 s after every
 grain has landed (touched something since its insertion) at the latest and adds
-Cundall's local damping
-(``COHESIVE_QUENCH``). What each of these trades does to the paper's observables is
+Cundall's local damping, and the step is ``t_c / 10`` instead of the paper's ``t_c /
+20`` (``COHESIVE``). What each of these trades does to the paper's observables is
 measured in ``benchmarks/protocol_fidelity.py`` (the README's fidelity table).
 
     preset_scene("fast", aspect_ratio=10.0, bond_number=1e4)
@@ -36,9 +37,12 @@ PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0,
              feed_rate=0.0, relax_threshold=1e-6, max_relax_time=1.0, dt_fraction=20.0,
              quench_damping=1.0, dtype="float64")
 
-# what the fast protocol changes besides the contact (same at every point)
+# what the fast protocol changes besides the contact (same at every point). The side
+# walls do not attract grains (the paper's do): in a box 8 d wide, grains released at
+# the top stick to cohesive walls on their way down and bridge the box (a d = 10, Bo_g =
+# 1e4 pile of 294 rods grew into the insertion band); every fidelity row ran so.
 FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
-                     quench_damping=100.0)
+                     quench_damping=100.0, wall_cohesion=False)
 
 # what the fast protocol adds where grains cohere (Bo_g > 0): the quench at the latest
 # 0.05 s after every grain has landed (Feed.landed_step), with Cundall's local damping 0.7
@@ -48,7 +52,12 @@ FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
 # the limit); with the elongation spring of before, 2 of 3 (README, Protocols). quench_after counted
 # before from the feed's end plus the longest fall from the insertion band: 0.40 s in a
 # tall box of 300 rods at d = 10, which put the trigger after the 0.4 s allowance.
-COHESIVE_QUENCH = dict(quench_after=0.05, quench_local_damping=0.7)
+# dt = t_c / 10 at cohesive points: the fidelity rows paper-local-cons (t_c / 20) and
+# paper-local-cons-dt10 agree within their seed scatter at d = 2 (3 seeds each) and d = 10
+# (2 and 3 seeds), in half the steps (README, fidelity table); one impact's e_n is unchanged
+# to 1e-3, its e_t moves from +0.14 to +0.21 at d = 2, 1 m/s (+0.12 at t_c / 200).
+# Without cohesion the softened contact is long already and keeps the paper's t_c / 20.
+COHESIVE = dict(quench_after=0.05, quench_local_damping=0.7, dt_fraction=10.0)
 
 
 def contact_softening(name: str, bond_number: float) -> float:
@@ -72,7 +81,7 @@ def preset_fields(name: str, bond_number: float = 0.0) -> dict:
         raise ConfigError(f"preset: expected one of {tuple(PRESETS)}, got {name!r}")
     fields = dict(PRESETS[name])
     if name == "fast" and bond_number > 0:
-        fields.update(COHESIVE_QUENCH)
+        fields.update(COHESIVE)
     factor = contact_softening(name, bond_number)
     if factor != 1.0:
         soft = soften(Scene(**fields), factor)

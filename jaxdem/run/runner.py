@@ -116,8 +116,9 @@ def reallocate(model: Model, params: Params, state: SimState):
             f"neighbour list needs {need_k} neighbours per grain (limit {MAX_CAPACITY}): "
             "grains are interpenetrating or the skin is far too large")
     # an unset pair capacity (the whole list) follows K
-    pair_capacity = model.pair_capacity and max(model.pair_capacity, pairs.sized(need_p))
-    new_model = model.with_capacity(capacity, cell_capacity, pair_capacity)
+    grown_k = model.with_capacity(capacity, cell_capacity)
+    pair_capacity = model.pair_capacity and max(model.pair_capacity, pairs.grown(grown_k, need_p))
+    new_model = grown_k.with_capacity(pair_capacity=pair_capacity)
     return new_model, rebuild_lists(new_model, params, state)
 
 
