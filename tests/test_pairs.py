@@ -136,7 +136,7 @@ def test_a_long_deposition_starts_with_one_entry_per_slot_and_grows_by_half_at_l
     assert start == big.n_slots + pairs.MARGIN < big.n_slots * big.capacity // 2
     small = model.with_capacity(pair_capacity=40)
     assert pairs.grown(small, 41) == max(pairs.sized(41), 60)
-    assert pairs.grown(small, 10) == 60  # a chunk that overflowed early: 1.5x
+    assert pairs.grown(small, 10) == 40  # the pair list did not overflow (K or a cell did)
     assert pairs.grown(small, 50) == pairs.sized(50) < n * k
     assert pairs.grown(small, 10 * n * k) == n * k
 

@@ -49,9 +49,12 @@ def sized(max_pairs: int) -> int:
 
 
 def grown(model: Model, max_pairs: int) -> int:
-    """The capacity after an overflow with ``max_pairs`` entries seen: :func:`sized`, and
-    at least ``OVERFLOW_GROWTH`` times the old one (a deposition's pile grows on, and
-    each new capacity is one more compilation), at most the whole list."""
+    """The capacity after an overflow with ``max_pairs`` entries seen: unchanged when the
+    pair list did not overflow (the neighbour list or a cell did), else :func:`sized`
+    and at least ``OVERFLOW_GROWTH`` times the old one (a deposition's pile grows on,
+    and each new capacity is one more compilation), at most the whole list."""
+    if max_pairs <= capacity(model):
+        return capacity(model)
     grow = max(sized(max_pairs), math.ceil(OVERFLOW_GROWTH * capacity(model)))
     return min(grow, model.n_slots * model.capacity)
 
