@@ -116,3 +116,21 @@ def test_a_feed_that_finds_no_room_stops_with_the_step_and_the_cause():
         runner.run_deposition(max_steps=400_000)
     assert 0 < info.value.grain < scene.n_grains  # the grain that could not be inserted
     assert info.value.value >= 0.5  # seconds without room
+
+
+def test_relaxation_time_counts_from_the_last_landing_not_the_feed_end():
+    # one grain released at rest from a band 30 w up, its lowest point at the band: it
+    # lands after the free fall sqrt(2 h / g) (by hand), and the allowance (never relaxed
+    # here) runs from there, so the fall from a tall box is not counted as relaxation
+    scene = jd.Scene(aspect_ratio=2.0, n_grains=1, seed=2, insertion="top", box_height=30.0,
+                     insert_speed=0.0, k_n=1e2, gamma_t=1e3, relax_threshold=1e-30,
+                     max_relax_time=0.01, dtype="float64", chunk_steps=2000)
+    runner = deposit(scene)
+    feed, params = index(runner.state.feed, 0), index(runner.params, 0)
+    dt = float(params.dt)
+    fall = np.sqrt(2.0 * 30.0 * scene.width / scene.gravity) / dt
+    assert fall > 4 * int(params.relax_steps)  # the old allowance would have ended mid-air
+    landed, fed = int(feed.landed_step), int(feed.feed_end_step)
+    assert abs((landed - fed) - fall) <= 2
+    assert not bool(feed.relaxed[()]) and bool(feed.done[()])
+    assert int(runner.state.step[0]) == landed + int(params.relax_steps)

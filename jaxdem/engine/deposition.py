@@ -156,7 +156,9 @@ def progress(params: Params, state: SimState) -> SimState:
     energy (when set; counted from :attr:`Feed.landed_step`, the first step at which
     the feed has ended and every grain has touched something since its insertion,
     so no grain is quenched before its first impact); it stays set once met and
-    switches the quench on (:func:`quenched`).
+    switches the quench on (:func:`quenched`). Done is relaxed, or out of time:
+    ``relax_steps`` after every grain has landed (:attr:`Feed.landed_step`), or at the
+    latest ``relax_steps + fall_steps`` after the feed's end (a grain that never lands).
     """
     feed = state.feed
     ke = state.kinetic_energy
@@ -175,7 +177,11 @@ def progress(params: Params, state: SimState) -> SimState:
             & (state.step - landed_step >= params.quench_steps))
     settled = ((~feeding) & landed & (ke < params.quench_threshold * reference)) | late
     relaxed = (~feeding) & landed & balanced & (ke < params.relax_threshold * reference)
-    out_of_time = (~feeding) & (state.step - feed_end >= params.relax_steps)
+    # the allowance runs from the landing of the last grain (the fall from the top of a
+    # tall box is not relaxation time), at the latest from the feed's end plus the fall
+    relaxing = (landed_step >= 0) & (state.step - landed_step >= params.relax_steps)
+    backstop = state.step - feed_end >= params.relax_steps + params.fall_steps
+    out_of_time = (~feeding) & (relaxing | backstop)
     state = _stalled(params, state, feeding)
     first = settled & ~feed.settled
     feed = feed.replace(ke_reference=reference, feed_end_step=feed_end, has_landed=has_landed,

@@ -87,7 +87,9 @@ class Params:
     n_target: jnp.ndarray  # int32, grains to deposit
     relax_threshold: jnp.ndarray  # fraction of the feeding kinetic energy
     relax_force: jnp.ndarray  # largest net force of a relaxed grain, in its weight
-    relax_steps: jnp.ndarray  # int32, steps allowed after feeding
+    relax_steps: jnp.ndarray  # int32, steps allowed for relaxation once every grain has landed
+    fall_steps: jnp.ndarray  # int32, longest fall from the grid's top to the floor, doubled:
+    # the allowance ends at the latest relax_steps + fall_steps after the feed's end
     quench_damping: jnp.ndarray  # factor on gamma_n, gamma_t once settled (1: none)
     quench_threshold: jnp.ndarray  # settled below this fraction of the peak kinetic energy
     quench_steps: jnp.ndarray  # int32, settled this many steps after every grain landed (-1: never)

@@ -14,8 +14,8 @@ last frame, with
     every_b = chunk_steps * ceil(H_b / (K * chunk_steps))
 
 at the start, ``H_b`` the most steps the scene is expected to run: its feed at
-the nominal rate plus ``max_relax_time`` (:func:`horizon`), or a step limit
-when the run has one. When ``K`` frames are held and another is due, or the
+the nominal rate, twice the longest fall and ``max_relax_time`` (:func:`horizon`),
+or a step limit when the run has one. When ``K`` frames are held and another is due, or the
 run ends off the schedule (it outlasts its horizon: insertions delayed for
 want of room), every other frame is dropped and ``every_b`` doubles, so the
 frames stay evenly spaced.
@@ -86,10 +86,10 @@ _FIELDS: dict = {}
 
 
 def horizon(params, max_steps: Optional[int] = None) -> np.ndarray:
-    """(B,) most steps each scene can run: feeding at the nominal rate plus the
-    relaxation allowance, capped by ``max_steps``. ``params`` is batched."""
+    """(B,) most steps each scene can run: feeding at the nominal rate, the longest
+    fall and the relaxation allowance, capped by ``max_steps``. ``params`` is batched."""
     feed = np.asarray(params.n_target, np.int64) * np.asarray(params.feed_interval, np.int64)
-    h = feed + np.asarray(params.relax_steps, np.int64)
+    h = feed + np.asarray(params.relax_steps, np.int64) + np.asarray(params.fall_steps, np.int64)
     if max_steps:
         h = np.minimum(h, int(max_steps))
     return np.maximum(h, 1).reshape(-1)

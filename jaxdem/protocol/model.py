@@ -26,7 +26,7 @@ from ..engine.forces import system_forces
 from ..engine.host_arrays import host_full, host_stack
 from ..engine.neighbors import build, empty_contacts, resized
 from .scales import (OVERLAP_RULE, TimeStep, box_geometry,  # noqa: F401 (re-exported)
-                     check_precision, dynamic_overlap, feed_rate, float32_spacing,
+                     check_precision, dynamic_overlap, fall_steps, feed_rate, float32_spacing,
                      grain_constants, relax_force, release_height, resting_overlap,
                      time_step, warn_unstable)
 from .presets import projection
@@ -116,6 +116,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),
         relax_steps=jnp.asarray(max(1, int(math.ceil(scene.max_relax_time / dt))), jnp.int32),
+        fall_steps=jnp.asarray(fall_steps(scene, dt), jnp.int32),
         quench_damping=f(scene.quench_damping), quench_threshold=f(scene.quench_threshold),
         quench_steps=jnp.asarray(
             int(math.ceil(scene.quench_after / dt))

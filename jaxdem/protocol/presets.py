@@ -9,7 +9,8 @@ every impact is the paper's, 0.99+), and with cohesion the paper's contact
 itself (:func:`contact_softening`); in both, grains released at the top of the
 box as in the paper, a box 8 d wide instead of 20 d whose side walls do not attract
 grains, a feed as fast as the room check allows, relaxation
-to 1e-6 of the peak kinetic energy, then a quench (contact damping x 100 once
+to 1e-6 of the peak kinetic energy within 0.4 s of the last grain's landing (the
+fall from the top of the box is not counted), then a quench (contact damping x 100 once
 settled) until the pile is static. A cohesive pile never meets the quench's kinetic
 threshold (its bonds ring), so with cohesion the quench starts 0.05 s after every
 grain has landed (touched something since its insertion) at the latest and adds
@@ -51,7 +52,8 @@ FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
 # after the quench started) against 0 of 3 with the contact quench alone (0.10-0.22 m g at
 # the limit); with the elongation spring of before, 2 of 3 (README, Protocols). quench_after counted
 # before from the feed's end plus the longest fall from the insertion band: 0.40 s in a
-# tall box of 300 rods at d = 10, which put the trigger after the 0.4 s allowance.
+# tall box of 300 rods at d = 10, which put the trigger after the 0.4 s allowance (then
+# counted from the feed's end too; it counts from the last landing since).
 # dt = t_c / 10 at cohesive points: the fidelity rows paper-local-cons (t_c / 20) and
 # paper-local-cons-dt10 agree within their seed scatter at d = 2 (3 seeds each) and d = 10
 # (2 and 3 seeds), in half the steps (README, fidelity table); one impact's e_n is unchanged

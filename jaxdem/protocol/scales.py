@@ -69,6 +69,17 @@ def box_geometry(scene: Scene):
     return band, top
 
 
+FALL_MARGIN = 2.0  # the relaxation allowance's backstop: this many longest falls
+
+
+def fall_steps(scene: Scene, dt: float) -> int:
+    """Steps of ``FALL_MARGIN`` falls from rest at the grid's top to the floor: how long
+    after the feed's end the last grain has landed at the latest (its first impact; the
+    relaxation allowance counts from there, :func:`jaxdem.engine.deposition.progress`)."""
+    top = box_geometry(scene)[1] * scene.width
+    return math.ceil(FALL_MARGIN * math.sqrt(2.0 * top / scene.gravity) / dt)
+
+
 def feed_rate(scene: Scene) -> float:
     """Grains inserted per second: ``Scene.feed_rate``, or the default low rate of a
     quarter of a row of grains (``W / d``) per fall time over one grain length."""

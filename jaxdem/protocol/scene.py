@@ -73,7 +73,10 @@ class Scene:
         insert_speed: largest random initial speed [m/s].
         relax_threshold: relaxed when mean kinetic energy < threshold x its
             value during feeding (the largest mean kinetic energy of the run).
-        max_relax_time: simulated time allowed for relaxation after feeding [s].
+        max_relax_time: simulated time allowed for relaxation [s], counted from the
+            step at which every grain has landed (touched something since its
+            insertion: in a tall box the last grain's fall is not relaxation time),
+            at the latest from the feed's end plus twice the longest fall.
         quench_damping: once the deposit has settled (fed, every grain touching,
             kinetic energy below ``quench_threshold`` of its peak), the contact
             damping rates are multiplied by this factor (>= 1): a nearly elastic

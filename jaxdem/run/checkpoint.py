@@ -129,6 +129,9 @@ UPGRADES = {
     "params.stall_steps": _stall_steps,
     "params.quench_steps": lambda a: np.full_like(a["params.feed_interval"], -1),
     "params.local_damping": lambda a: np.zeros_like(a["params.dt"]),
+    # the older allowance ran from the feed's end: no fall, and landed_step (upgraded to
+    # the feed's end, or later) never ends it sooner
+    "params.fall_steps": lambda a: np.zeros_like(a["params.relax_steps"]),
     "params.release_height": lambda a: np.asarray(a["params.insert_height"]),
     "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
     # the older quench_steps counted from the feed's end (the longest first fall included)
