@@ -60,7 +60,9 @@ def test_interrupted_and_resumed_deposit_has_the_frames_of_a_straight_one(tmp_pa
     straight, resumed = str(tmp_path / "a.h5"), str(tmp_path / "b.h5")
     assert cli.main(["deposit", "--out", straight, "--frames", "3"] + OPTIONS) == 0
     a = _frames(straight)
-    assert a["count"].tolist() == [3] and a["step"][0, 0] == a["every"][0]
+    # the feed is room-limited, so the run outlasts its horizon: three frames were held
+    # and the final state, due as a fourth, thinned them to every other one
+    assert a["count"].tolist() == [2] and a["step"][0, 0] == a["every"][0]
     with h5py.File(straight, "r") as f:  # the last frame is the final state
         assert np.array_equal(a["position"][0, -1], f["state/position"][0])
         assert np.array_equal(a["angle"][0, -1], f["state/angle"][0])

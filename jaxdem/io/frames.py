@@ -14,7 +14,7 @@ last frame, with
     every_b = chunk_steps * ceil(H_b / (K * chunk_steps))
 
 at the start, ``H_b`` the most steps the scene is expected to run: its feed at
-the nominal rate, twice the longest fall and ``max_relax_time`` (:func:`horizon`),
+the nominal rate, the last grain's fall and ``max_relax_time`` (:func:`horizon`),
 or a step limit when the run has one. When ``K`` frames are held and another is due, or the
 run ends off the schedule (it outlasts its horizon: insertions delayed for
 want of room), every other frame is dropped and ``every_b`` doubles, so the
@@ -86,10 +86,14 @@ _FIELDS: dict = {}
 
 
 def horizon(params, max_steps: Optional[int] = None) -> np.ndarray:
-    """(B,) most steps each scene can run: feeding at the nominal rate, the longest
-    fall and the relaxation allowance, capped by ``max_steps``. ``params`` is batched."""
+    """(B,) most steps each scene is expected to run: feeding at the nominal rate, the
+    last grain's fall from where grains enter (from rest: the top band, or the drop
+    height above the surface) and the relaxation allowance, capped by ``max_steps``.
+    ``params`` is batched."""
     feed = np.asarray(params.n_target, np.int64) * np.asarray(params.feed_interval, np.int64)
-    h = feed + np.asarray(params.relax_steps, np.int64) + np.asarray(params.fall_steps, np.int64)
+    fall = np.sqrt(2.0 * np.asarray(params.insert_height, float)
+                   / np.asarray(params.gravity, float)) / np.asarray(params.dt, float)
+    h = feed + np.asarray(params.relax_steps, np.int64) + np.ceil(fall).astype(np.int64)
     if max_steps:
         h = np.minimum(h, int(max_steps))
     return np.maximum(h, 1).reshape(-1)
