@@ -214,6 +214,8 @@ def test_checkpoint_of_an_older_version_gains_the_new_leaves(fresh, tmp_path):
     ckpt = checkpoint.load(path, TINY)
     assert ckpt.model.tangential_spring == "elongation"
     assert np.all(np.asarray(ckpt.params.quench_damping) == 1.0)
+    # the allowance of before: from the feed's end, no fall counted
+    assert np.all(np.asarray(ckpt.params.fall_steps) == 0)
     assert not np.any(np.asarray(ckpt.state.feed.settled))
     np.testing.assert_array_equal(np.asarray(ckpt.params.stall_steps),
                                   np.asarray(fresh.params.stall_steps))

@@ -15,8 +15,8 @@ last frame, with
 
 at the start, ``H_b`` the most steps the scene is expected to run: its feed at
 the nominal rate, the last grain's fall and ``max_relax_time`` (:func:`horizon`),
-or a step limit when the run has one. When ``K`` frames are held and another is due, or the
-run ends off the schedule (it outlasts its horizon: insertions delayed for
+or a step limit when the run has one. When ``K`` frames are held and another is
+due, or the run ends off the schedule (it outlasts its horizon: insertions delayed for
 want of room), every other frame is dropped and ``every_b`` doubles, so the
 frames stay evenly spaced.
 So a run that lasts ``K * every_b`` steps has ``K`` frames exactly evenly
