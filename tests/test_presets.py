@@ -98,3 +98,16 @@ def test_fast_and_paper_contact_report_the_same_deposit():
     print(f"\n[measured] fast {reports[0]}, paper contact {reports[1]}")
     assert reports[0] == reports[1]
     assert reports[0]["active"] == 5 and reports[0]["box"] == 16.0
+
+
+def test_overlap_warning_names_cohesion_only_where_grains_cohere():
+    # the fast preset's softened contact overlaps ~2 % of w at the fall from the top of
+    # the box: the warning names the impact, and cohesion only at a cohesive point
+    from jaxdem.protocol.scales import time_step, warn_unstable
+    for bond, cohesive in ((0.0, False), (1e4, True)):
+        scene = preset_scene("fast", aspect_ratio=10.0, n_grains=31, bond_number=bond,
+                             k_n=2.0)
+        with pytest.warns(RuntimeWarning, match="deepest expected overlap") as caught:
+            warn_unstable(scene, time_step(scene))
+        text = str(caught[0].message)
+        assert "impact" in text and ("cohesion" in text) == cohesive, text

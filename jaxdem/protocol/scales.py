@@ -186,10 +186,11 @@ def warn_unstable(scene: Scene, ts: TimeStep, dt: float = 0.0):
     limit, and when the deepest expected overlap breaks the 1 % rule (SPEC 1)."""
     if ts.max_overlap > OVERLAP_RULE and scene not in _SOFT_WARNED:
         _SOFT_WARNED.add(scene)
+        cause = "an impact at the largest expected speed" + (
+            " with cohesion engaged at once" if scene.bond_number > 0 else "")
         warnings.warn(
-            f"k_n: the deepest expected overlap {ts.max_overlap:.2g} w (impact with cohesion "
-            f"engaged at once) exceeds 1 % of a width: grains are softer than hard grains",
-            RuntimeWarning, stacklevel=3)
+            f"k_n: the deepest expected overlap {ts.max_overlap:.2g} w ({cause}) exceeds "
+            f"1 % of a width: grains are softer than hard grains", RuntimeWarning, stacklevel=3)
     dt = dt or scene.dt
     if dt > 0 and dt > ts.stable_dt:
         warnings.warn(
