@@ -86,6 +86,14 @@ def _paper(**changes):
     return lambda scene: scene.replace(**changes)
 
 
+WIDE = 20.0  # [d] the paper's box width, for the box-width row
+
+
+def _wider(scene: Scene) -> int:
+    """Grains that fill a box ``WIDE`` d wide as deep as ``scene``'s fills its own."""
+    return int(round(scene.n_grains * WIDE / scene.box_width_factor))
+
+
 # name -> (what it changes, scene transform applied to the reference scene)
 ROWS = {
     "paper": ("reference: the paper's contact, released at the top of the box", _paper()),
@@ -128,6 +136,16 @@ ROWS = {
     "paper-local-cons-dt10": ("paper-local-cons at dt = t_c / 10 (twice the paper's step; "
                               "the fast protocol at cohesive points)",
                               _paper(tangential_spring="conservative", dt_fraction=10.0, **LOCAL)),
+    "paper-cons-dt10": ("paper-cons at dt = t_c / 10 (the step of the fast protocol at "
+                        "cohesive points), without cohesion",
+                        _paper(tangential_spring="conservative", dt_fraction=10.0)),
+    "soft10-cons": ("fast-cons softened 10x instead of 50x: the deepest impact overlap 1 % of w "
+                    "instead of 1.9 %", lambda s: soften(s, 10.0).replace(
+                        tangential_spring="conservative")),
+    "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
+                      "pile depth)", lambda s: _fast(tangential_spring="conservative",
+                                                     box_width_factor=WIDE,
+                                                     n_grains=_wider(s))(s)),
 }
 
 
@@ -214,10 +232,21 @@ def observables(path: str) -> dict:
         bins = m["principal_bins"][:]
         centres = 0.5 * (bins[:-1] + bins[1:])
         vertical = float(np.sum(hist[np.abs(centres - np.pi / 2) < np.pi / 6]) * (np.pi / len(hist)))
-        return dict(phi=float(m["packing_fraction"][0]), S=float(m["order"][0]),
+        # f(theta) within one bin of the vertical: standing rods (the report's finding 4)
+        o_bins = m["orientation_bins"][:]
+        o_centres = 0.5 * (o_bins[:-1] + o_bins[1:])
+        o_hist = m["orientation_hist"][0]
+        near = np.abs(o_centres - np.pi / 2) < (o_bins[1] - o_bins[0])
+        standing = float(np.mean(o_hist[near]))
+        return dict(phi=float(m["packing_fraction"][0]), S=float(m["order"][0]), standing=standing,
                     vertical=vertical, z=float(m["coordination"][0]),
                     f_theta=m["orientation_hist"][0].tolist(),
-                    relaxed=bool(f["relaxed"][0]), steps=int(f["steps"][0]))
+                    relaxed=bool(f["relaxed"][0]), steps=int(f["steps"][0]),
+                    kinetic=_first(m, "kinetic_energy_ratio"), force=_first(m, "force_residual"))
+
+
+def _first(group, name):
+    return float(group[name][0]) if name in group else None
 
 
 def collect(out_dir: str) -> dict:
@@ -245,10 +274,20 @@ def _mean_sd(values) -> str:
     return f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}"
 
 
+def _least_at_rest(runs) -> str:
+    """The seed furthest from rest at its end: its kinetic energy over the peak and its
+    largest net force without the dashpots, in weights (``-`` for files without them)."""
+    if any(o.get("kinetic") is None for o in runs):
+        return "-"
+    worst = max(runs, key=lambda o: (o["force"], o["kinetic"]))
+    return f"{worst['kinetic']:.1e}, {worst['force']:.2g}"
+
+
 def table(found: dict) -> str:
-    lines = ["| row | what it changes | d | Bo_g | seeds | phi | S | vertical share | z | "
-             "relaxed | steps | wall per run [s] | cost vs paper |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| row | what it changes | d | Bo_g | seeds | phi | S | f(pi/2) | vertical share | z | "
+             "relaxed | least at rest: KE / peak, net force [m g] | steps | wall per run [s] | "
+             "cost vs paper |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     paper_wall = {(d, bo): np.mean([o["wall"] for o in runs])
                   for (row, d, bo), runs in found.items() if row == "paper"}
     for (row, d, bo), runs in sorted(found.items(), key=lambda kv: (list(ROWS).index(kv[0][0]),
@@ -259,8 +298,9 @@ def table(found: dict) -> str:
         lines.append(
             f"| {row} | {ROWS[row][0]} | {d:g} | {bond} | {len(runs)} | "
             f"{_mean_sd([o['phi'] for o in runs])} | {_mean_sd([o['S'] for o in runs])} | "
+            f"{_mean_sd([o['standing'] for o in runs])} | "
             f"{_mean_sd([o['vertical'] for o in runs])} | {_mean_sd([o['z'] for o in runs])} | "
-            f"{sum(o['relaxed'] for o in runs)}/{len(runs)} | "
+            f"{sum(o['relaxed'] for o in runs)}/{len(runs)} | {_least_at_rest(runs)} | "
             f"{int(np.mean([o['steps'] for o in runs]))} | {wall:.0f} | {ratio} |")
     return "\n".join(lines)
 

@@ -146,6 +146,9 @@ def main(argv=None):
     p.add_argument("--keep", default=None, metavar="DIR",
                    help="with --full: write the sweeps' result files (MODE.h5) here")
     args = p.parse_args(argv)
+    if not args.full and args.steps <= args.chunk:
+        p.error(f"--steps: {args.steps} must exceed --chunk {args.chunk} (the first chunk "
+                "compiles and is not timed)")
     sweep = load_sweep(args.sweep)
     jax.config.update("jax_num_cpu_devices", min(os.cpu_count() or 1, sweep.n_points))
     if args.full:
