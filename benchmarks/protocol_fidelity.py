@@ -91,7 +91,7 @@ WIDE = 20.0  # [d] the paper's box width, for the box-width row
 
 def _wider(scene: Scene) -> int:
     """Grains that fill a box ``WIDE`` d wide as deep as ``scene``'s fills its own."""
-    return int(round(scene.n_grains * WIDE / scene.box_width_factor))
+    return round(scene.n_grains * WIDE / scene.box_width_factor)
 
 
 # name -> (what it changes, scene transform applied to the reference scene)
