@@ -9,8 +9,9 @@
 # here: if one call cannot hold both parts, run "step" and "batch" in two calls.
 #
 # Sizes can be cut for a try on a CPU: GPU_CHECK_N="300 1000" GPU_CHECK_STEPS=200
-# GPU_CHECK_HORIZON=1000 GPU_CHECK_BATCH=sweeps/tiny.toml. Each part writes its own log, so a part cut short by a time
-# limit leaves the parts before it.
+# GPU_CHECK_HORIZON=2000 (more than the 1,000-step chunk, which compiles and is not
+# timed) GPU_CHECK_BATCH=sweeps/tiny.toml. Each part writes its own log, so a part cut
+# short by a time limit leaves the parts before it.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-${OUT:-benchmarks/results/gpu}}"
