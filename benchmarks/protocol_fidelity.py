@@ -142,6 +142,10 @@ ROWS = {
     "soft10-cons": ("fast-cons softened 10x instead of 50x: the deepest impact overlap 1 % of w "
                     "instead of 1.9 %", lambda s: soften(s, 10.0).replace(
                         tangential_spring="conservative")),
+    "paper-cons-w20": (f"paper-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
+                       "pile depth): the reference of fast-cons-w20",
+                       lambda s: _paper(tangential_spring="conservative", box_width_factor=WIDE,
+                                        n_grains=_wider(s))(s)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,
