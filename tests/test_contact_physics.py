@@ -11,12 +11,14 @@ compiles once per file.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from jaxdem import Runner, Scene, Wall, prepare_configuration
+from jaxdem.engine.forces import contact_forces
 from jaxdem.protocol.model import grain_constants
 from jaxdem.run.runner import index
 
@@ -498,11 +500,13 @@ def gas(scene, n=50, box=30.0, v_si=0.5, walls=True, seed=3, half_lengths=None):
     return pos, angle, vel, omega, wl, t_c
 
 
+# one compiled program per model (eagerly, each of its ~250 operations compiled alone)
+_contact_forces = jax.jit(contact_forces, static_argnums=0)
+
+
 def energy(sim_model, params, state):
     """Kinetic plus Hertz energy ``(2/5) k delta^2.5`` per touching slot (weighted)."""
-    from jaxdem.engine.forces import contact_forces
-    from jaxdem.engine.geometry import pair_weights  # noqa: F401  (weights enter via the forces)
-    pair, wall = contact_forces(sim_model, params, state.grains, state.contacts)
+    pair, wall = _contact_forces(sim_model, params, state.grains, state.contacts)
     e = kinetic(state.grains)
     for c, half in ((pair, 1.0), (wall, 1.0)):  # half list: each pair once
         d = np.asarray(c.overlap)

@@ -1,6 +1,7 @@
 """Deposition under gravity: relaxed, inside the box, shallow overlaps, reproducible,
 and compiled once however many grains are fed in."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -23,9 +24,13 @@ def deposit(scene):
     return runner
 
 
+# one compiled program per model (eagerly, each of its ~250 operations compiled alone)
+_contact_forces = jax.jit(contact_forces, static_argnums=0)
+
+
 def largest_overlap(runner):
     params, state = index(runner.params, 0), index(runner.state, 0)
-    pair, wall = contact_forces(runner.model, params, state.grains, state.contacts)
+    pair, wall = _contact_forces(runner.model, params, state.grains, state.contacts)
     return max(float(np.max(pair.overlap)), float(np.max(wall.overlap)))
 
 
