@@ -146,6 +146,14 @@ ROWS = {
                        "pile depth): the reference of fast-cons-w20",
                        lambda s: _paper(tangential_spring="conservative", box_width_factor=WIDE,
                                         n_grains=_wider(s))(s)),
+    "fast-cons-damped": ("fast-cons with gamma_t = 3000 1/s and no quench (the damping of "
+                         "sweeps/quick.toml: restitution 0.4-0.8 instead of 0.99)",
+                         _fast(tangential_spring="conservative", gamma_t=3000.0,
+                               quench_damping=1.0)),
+    "fast-cons-surface2": ("fast-cons dropped 2 w above the surface instead of released at the "
+                           "top of the box (the insertion of sweeps/quick.toml)",
+                           _fast(tangential_spring="conservative", insertion="surface",
+                                 drop_height=2.0)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,
