@@ -154,6 +154,10 @@ ROWS = {
                            "top of the box (the insertion of sweeps/quick.toml)",
                            _fast(tangential_spring="conservative", insertion="surface",
                                  drop_height=2.0)),
+    "fast-cons-surface10": ("fast-cons dropped 10 w above the surface instead of released at "
+                            "the top of the box",
+                            _fast(tangential_spring="conservative", insertion="surface",
+                                  drop_height=10.0)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,
