@@ -158,6 +158,10 @@ ROWS = {
                             "the top of the box",
                             _fast(tangential_spring="conservative", insertion="surface",
                                   drop_height=10.0)),
+    "fast-cons-surface2-slow": ("fast-cons-surface2 fed at 500 grains/s instead of 5000: "
+                                "arrivals spaced in time",
+                                _fast(tangential_spring="conservative", insertion="surface",
+                                      drop_height=2.0, feed_rate=500.0)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,
