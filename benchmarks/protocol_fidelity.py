@@ -82,6 +82,11 @@ def _fast(**changes):
     return build
 
 
+def _fast_cons(**changes):
+    """The fast protocol with the conservative tangential spring (the engine's default)."""
+    return _fast(tangential_spring="conservative", **changes)
+
+
 def _paper(**changes):
     return lambda scene: scene.replace(**changes)
 
@@ -148,20 +153,16 @@ ROWS = {
                                         n_grains=_wider(s))(s)),
     "fast-cons-damped": ("fast-cons with gamma_t = 3000 1/s and no quench (the damping of "
                          "sweeps/quick.toml: restitution 0.4-0.8 instead of 0.99)",
-                         _fast(tangential_spring="conservative", gamma_t=3000.0,
-                               quench_damping=1.0)),
+                         _fast_cons(gamma_t=3000.0, quench_damping=1.0)),
     "fast-cons-surface2": ("fast-cons dropped 2 w above the surface instead of released at the "
                            "top of the box (the insertion of sweeps/quick.toml)",
-                           _fast(tangential_spring="conservative", insertion="surface",
-                                 drop_height=2.0)),
+                           _fast_cons(insertion="surface", drop_height=2.0)),
     "fast-cons-surface10": ("fast-cons dropped 10 w above the surface instead of released at "
                             "the top of the box",
-                            _fast(tangential_spring="conservative", insertion="surface",
-                                  drop_height=10.0)),
+                            _fast_cons(insertion="surface", drop_height=10.0)),
     "fast-cons-surface2-slow": ("fast-cons-surface2 fed at 500 grains/s instead of 5000: "
                                 "arrivals spaced in time",
-                                _fast(tangential_spring="conservative", insertion="surface",
-                                      drop_height=2.0, feed_rate=500.0)),
+                                _fast_cons(insertion="surface", drop_height=2.0, feed_rate=500.0)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,

@@ -21,6 +21,8 @@ import os
 import sys
 import time
 
+import pytest
+
 COMPILE = "/jax/core/compile/backend_compile_duration"
 TRACE = "/jax/core/compile/jaxpr_trace_duration"
 LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
@@ -48,24 +50,15 @@ def pytest_configure(config):
     jax.monitoring.register_event_listener(_on_event)
 
 
-def _wrap_protocol():
-    import pytest
-
-    @pytest.hookimpl(hookwrapper=True)
-    def pytest_runtest_protocol(item, nextitem):
-        s0, c0 = dict(_seconds), dict(_counts)
-        t0 = time.perf_counter()
-        yield
-        wall = time.perf_counter() - t0
-        seconds = {k: v - s0.get(k, 0.0) for k, v in _seconds.items() if v > s0.get(k, 0.0)}
-        counts = {k: v - c0.get(k, 0) for k, v in _counts.items() if v > c0.get(k, 0)}
-        _rows.append({"test": item.nodeid, "wall": wall, "seconds": seconds, "counts": counts})
-
-    return pytest_runtest_protocol
-
-
-if "pytest" in sys.modules:
-    pytest_runtest_protocol = _wrap_protocol()
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    s0, c0 = dict(_seconds), dict(_counts)
+    t0 = time.perf_counter()
+    yield
+    wall = time.perf_counter() - t0
+    seconds = {k: v - s0.get(k, 0.0) for k, v in _seconds.items() if v > s0.get(k, 0.0)}
+    counts = {k: v - c0.get(k, 0) for k, v in _counts.items() if v > c0.get(k, 0)}
+    _rows.append({"test": item.nodeid, "wall": wall, "seconds": seconds, "counts": counts})
 
 
 def pytest_sessionfinish(session):
