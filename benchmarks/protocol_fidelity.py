@@ -73,6 +73,12 @@ FALL = dict(insertion="fall", drop_height=3.0, feed_rate=1000.0, quench_after=0.
 # the quench 0.05 s after the last grain's first impact at the latest, with Cundall's local
 # damping beside the contact damping (Scene.quench_local_damping)
 LOCAL = dict(quench_after=0.05, quench_local_damping=0.7)
+# [m/s] downward speed at release from the top band: the fall from v^2 / (2 g) = 2.5 w
+# higher, and a band that clears sooner (the room-limited feed 2.8x at d = 2, 1.5x at d = 10)
+RELEASE = 0.5
+# [grains/s] half the top insertion's room-limited feed, measured in the 8 d box (fast-cons
+# scenes, released at rest: 120 grains at d = 2 in 0.506 s, 300 at d = 10 in 0.613 s)
+HALF_FEED = {2.0: 118.0, 10.0: 245.0}
 
 
 def _fast(**changes):
@@ -163,6 +169,28 @@ ROWS = {
     "fast-cons-surface2-slow": ("fast-cons-surface2 fed at 500 grains/s instead of 5000: "
                                 "arrivals spaced in time",
                                 _fast_cons(insertion="surface", drop_height=2.0, feed_rate=500.0)),
+    "fast-cons-fall": ("fast-cons with the insertion, feed and quench of paper-fall (grains "
+                       "enter 3 w above the surface at the speed of the fall from the top)",
+                       _fast_cons(**FALL)),
+    "paper-local-cons-dt10-v05": ("paper-local-cons-dt10 with every grain released at "
+                                  f"{RELEASE:g} m/s downwards: the fall from 2.5 w higher, "
+                                  "and a faster room-limited feed",
+                                  _paper(tangential_spring="conservative", dt_fraction=10.0,
+                                         release_speed=RELEASE, **LOCAL)),
+    "paper-local-cons-dt10-halffeed": ("paper-local-cons-dt10 fed at half the rate the room "
+                                       "check lets through (measured: 237/s at d = 2, 489/s at "
+                                       "d = 10 in the 8 d box)",
+                                       lambda s: _paper(tangential_spring="conservative",
+                                                        dt_fraction=10.0,
+                                                        feed_rate=HALF_FEED[s.aspect_ratio],
+                                                        **LOCAL)(s)),
+    "fast-cons-halffeed": ("fast-cons fed at half the rate the room check lets through",
+                           lambda s: _fast_cons(feed_rate=HALF_FEED[s.aspect_ratio])(s)),
+    "fast-cons-fall-halffeed": ("fast-cons-fall fed at the rate of fast-cons-halffeed",
+                                lambda s: _fast_cons(**{**FALL, "feed_rate":
+                                                        HALF_FEED[s.aspect_ratio]})(s)),
+    "fast-cons-v05": (f"fast-cons with every grain released at {RELEASE:g} m/s downwards",
+                      _fast_cons(release_speed=RELEASE)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
                       "pile depth)", lambda s: _fast(tangential_spring="conservative",
                                                      box_width_factor=WIDE,

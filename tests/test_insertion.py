@@ -54,6 +54,23 @@ def test_fall_insertion_is_the_top_insertions_fall_started_lower():
           f"fall: {v:.4f} m/s at {y:.2f} w (by hand {speed(y):.4f})")
 
 
+def test_release_speed_is_a_fall_from_higher_up():
+    """Released from the top band at ``v0`` downwards: ``y(t) = H - v0 t - g t^2 / 2``,
+    the fall from ``v0^2 / (2 g)`` above the band (by hand); a ``"fall"`` insertion of
+    the same scene passes each height at that fall's speed."""
+    v0 = 0.4  # [m/s]
+    top = jd.Scene(insertion="top", release_speed=v0, **BASE)
+    g, w, release = top.gravity, top.width, 60.0
+    (y, v, t), = _flight(top, [30])
+    assert y == pytest.approx(release - (v0 * t + 0.5 * g * t * t) / w, abs=1e-3)
+    assert v == pytest.approx(-(v0 + g * t), rel=1e-4)
+    speed = lambda lowest: -math.sqrt(v0 * v0 + 2 * g * (release - lowest) * w)  # noqa: E731
+    for y, v, t in _flight(top.replace(insertion="fall"), [1, 2]):
+        assert v == pytest.approx(speed(y), rel=1e-3)
+    with pytest.raises(ConfigError, match="release_speed"):
+        jd.Scene(release_speed=-1.0)
+
+
 def test_fall_insertion_geometry_and_validation():
     fall = jd.Scene(insertion="fall", **BASE)
     band, top = box_geometry(fall)

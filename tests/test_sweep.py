@@ -297,12 +297,14 @@ def test_shape_batches_run_each_group_in_its_own_shapes(tiny, tmp_path):
 
 def _worker_sweep(tiny):
     """tiny.toml as a worker sweep (24 grains): one point per batch, each in its own
-    shapes; Bo_g in {1e3, 2e3}, so two points share a static model (and its compiled
-    program, which each device needs compiled for itself)."""
+    shapes; d = 2 and Bo_g in {1e3, 2e3, 3e3, 4e3}, so the four points share a static
+    model (and its compiled program, which each device needs compiled for itself:
+    one model keeps the compilations to one per device)."""
     # chunks of 10 steps: the interrupt below (both batches three chunks in) lands
     # early in the batches whatever the compile times (a cold cache in CI)
     return parse_sweep(tiny.text.replace('batching = "grid"', 'batching = "shape"')
-                       .replace("bond_number = [0, 1e3]", "bond_number = [1e3, 2e3]")
+                       .replace("aspect_ratio = [2, 3]", "aspect_ratio = [2]")
+                       .replace("bond_number = [0, 1e3]", "bond_number = [1e3, 2e3, 3e3, 4e3]")
                        .replace("max_batch = 2", "max_batch = 1").replace("workers = 1",
                                                                            "workers = 2")
                        .replace("chunk_steps = 50", "chunk_steps = 10")

@@ -65,10 +65,11 @@ def insert(model: Model, params: Params, state: SimState) -> SimState:
     # the lowest point of the grain sits at the band height, whatever its tilt
     y = y0 + a * jnp.abs(jnp.sin(angle)) + r
     velocity = jax.random.uniform(k_v, (2,), dtype, -1.0, 1.0) * params.insert_speed
+    v0 = params.release_speed
     if model.insertion == "fall":  # ... and the speed it has there
         drop = jnp.maximum(params.release_height - y0, 0.0)
-        v_fall = jnp.sqrt(2.0 * params.gravity * drop)
-        velocity = velocity.at[1].add(-v_fall)
+        v0 = jnp.sqrt(v0 * v0 + 2.0 * params.gravity * drop)
+    velocity = velocity.at[1].add(-v0)
 
     cand = Body(x[:, None], y[:, None], jnp.cos(angle)[:, None], jnp.sin(angle)[:, None],
                 jnp.full((m, 1), a, dtype), jnp.full((m, 1), r, dtype))

@@ -84,6 +84,7 @@ class Params:
     feed_interval: jnp.ndarray  # int32, steps between insertions
     stall_steps: jnp.ndarray  # int32, steps without room to insert that stop the run
     insert_speed: jnp.ndarray  # largest initial speed [w/s]
+    release_speed: jnp.ndarray  # downward speed added at insertion [w/s]
     n_target: jnp.ndarray  # int32, grains to deposit
     relax_threshold: jnp.ndarray  # fraction of the feeding kinetic energy
     relax_force: jnp.ndarray  # largest net force of a relaxed grain, in its weight

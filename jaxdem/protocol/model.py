@@ -112,6 +112,7 @@ def make_params(scene: Scene, walls: Sequence[Wall], dt: float, cell_size: float
         grain_inertia=f(inertia), box_width=f(scene.box_width), insert_height=f(band),
         release_height=f(release_height(scene)),
         feed_interval=jnp.asarray(interval, jnp.int32), insert_speed=f(scene.insert_speed / w),
+        release_speed=f(scene.release_speed / w),
         stall_steps=jnp.asarray(max(20 * interval, int(math.ceil(STALL_TIME / dt))), jnp.int32),
         n_target=jnp.asarray(scene.n_grains, jnp.int32), relax_threshold=f(scene.relax_threshold),
         relax_force=f(relax_force(scene, box_geometry(scene)[1])),

@@ -120,7 +120,8 @@ def time_step(scene: Scene) -> TimeStep:
     m_pair = 0.5 * reduced
     band, top = box_geometry(scene)
     fall = scene.drop_height if scene.insertion == "surface" else release_height(scene)
-    v = math.sqrt(2.0 * (g / w) * fall) + math.sqrt(2.0) * scene.insert_speed / w  # w/s
+    v0 = scene.release_speed / w  # [w/s]
+    v = math.sqrt(2.0 * (g / w) * fall + v0 * v0) + math.sqrt(2.0) * scene.insert_speed / w
     impact = 2.94 * (1.25 * m_pair / k) ** 0.4 * v**-0.2
     d_max = dynamic_overlap(k, (scene.bond_number + 1.0) * mass * (g / w), m_pair, v)
     period = 2.0 * math.pi * math.sqrt(m_pair / (1.5 * k * math.sqrt(d_max)))

@@ -71,6 +71,11 @@ class Scene:
             through).
         drop_height: [w], for ``insertion = "surface"`` and ``"fall"``.
         insert_speed: largest random initial speed [m/s].
+        release_speed: downward speed added to every grain at insertion [m/s].
+            From the top band it is the fall from ``v^2 / (2 g)`` higher, and the
+            band, where grains would start at rest, clears sooner, so the room check
+            lets a faster feed through (a faster feed: see the README's fidelity
+            table); with ``"fall"`` the speed at the drop height is that fall's.
         relax_threshold: relaxed when mean kinetic energy < threshold x its
             value during feeding (the largest mean kinetic energy of the run).
         max_relax_time: simulated time allowed for relaxation [s], counted from the
@@ -140,6 +145,7 @@ class Scene:
     insertion: str = "top"
     drop_height: float = 10.0
     insert_speed: float = 0.1
+    release_speed: float = 0.0
     relax_threshold: float = 1e-6
     max_relax_time: float = 1.0
     quench_damping: float = 1.0
@@ -265,8 +271,8 @@ def _validate(s: Scene):
                  "skin", "relax_threshold"):
         _require(getattr(s, name) > 0.0, f"{name}: must be > 0, got {getattr(s, name)}")
     for name in ("kt_over_kn", "gamma_t", "gamma_n_over_gamma_t", "mu", "cohesion_range",
-                 "box_height", "feed_rate", "insert_speed", "max_relax_time", "dt",
-                 "checkpoint_seconds"):
+                 "box_height", "feed_rate", "insert_speed", "release_speed", "max_relax_time",
+                 "dt", "checkpoint_seconds"):
         _require(getattr(s, name) >= 0.0, f"{name}: must be >= 0, got {getattr(s, name)}")
     _require(s.quench_damping >= 1.0, f"quench_damping: must be >= 1, got {s.quench_damping}")
     _require(s.quench_after >= 0.0, f"quench_after: must be >= 0 [s], got {s.quench_after}")

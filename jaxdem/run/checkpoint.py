@@ -133,6 +133,7 @@ UPGRADES = {
     # the feed's end, or later) never ends it sooner
     "params.fall_steps": lambda a: np.zeros_like(a["params.relax_steps"]),
     "params.release_height": lambda a: np.asarray(a["params.insert_height"]),
+    "params.release_speed": lambda a: np.zeros_like(a["params.dt"]),
     "state.feed.settled": lambda a: np.zeros_like(a["state.feed.relaxed"]),
     # the older quench_steps counted from the feed's end (the longest first fall included)
     "state.feed.landed_step": lambda a: np.asarray(a["state.feed.feed_end_step"]),
