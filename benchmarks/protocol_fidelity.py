@@ -189,6 +189,20 @@ ROWS = {
     "fast-cons-fall-halffeed": ("fast-cons-fall fed at the rate of fast-cons-halffeed",
                                 lambda s: _fast_cons(**{**FALL, "feed_rate":
                                                         HALF_FEED[s.aspect_ratio]})(s)),
+    "paper-cons-halffeed": ("paper-cons fed at half the rate the room check lets through: the "
+                            "reference of fast-cons-halffeed",
+                            lambda s: _paper(tangential_spring="conservative",
+                                             feed_rate=HALF_FEED[s.aspect_ratio])(s)),
+    "paper-cons-quarterfeed": ("paper-cons fed at a quarter of the rate the room check lets "
+                               "through: the reference of fast-cons-quarterfeed",
+                               lambda s: _paper(tangential_spring="conservative",
+                                                feed_rate=HALF_FEED[s.aspect_ratio] / 2.0)(s)),
+    "fast-cons-quarterfeed": ("fast-cons fed at a quarter of the rate the room check lets "
+                              "through", lambda s: _fast_cons(
+                                  feed_rate=HALF_FEED[s.aspect_ratio] / 2.0)(s)),
+    "fast-cons-eighthfeed": ("fast-cons fed at an eighth of the rate the room check lets "
+                             "through", lambda s: _fast_cons(
+                                 feed_rate=HALF_FEED[s.aspect_ratio] / 4.0)(s)),
     "fast-cons-v05": (f"fast-cons with every grain released at {RELEASE:g} m/s downwards",
                       _fast_cons(release_speed=RELEASE)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
