@@ -97,6 +97,17 @@ def _paper(**changes):
     return lambda scene: scene.replace(**changes)
 
 
+def _paper_cons(**changes):
+    """The paper's contact with the conservative tangential spring."""
+    return _paper(tangential_spring="conservative", **changes)
+
+
+def _fed(build, fraction: float):
+    """``build``'s scene fed at ``fraction`` of the top insertion's room-limited rate."""
+    return lambda scene: build(scene).replace(
+        feed_rate=2.0 * fraction * HALF_FEED[scene.aspect_ratio])
+
+
 WIDE = 20.0  # [d] the paper's box width, for the box-width row
 
 
@@ -180,29 +191,20 @@ ROWS = {
     "paper-local-cons-dt10-halffeed": ("paper-local-cons-dt10 fed at half the rate the room "
                                        "check lets through (measured: 237/s at d = 2, 489/s at "
                                        "d = 10 in the 8 d box)",
-                                       lambda s: _paper(tangential_spring="conservative",
-                                                        dt_fraction=10.0,
-                                                        feed_rate=HALF_FEED[s.aspect_ratio],
-                                                        **LOCAL)(s)),
+                                       _fed(_paper_cons(dt_fraction=10.0, **LOCAL), 0.5)),
     "fast-cons-halffeed": ("fast-cons fed at half the rate the room check lets through",
-                           lambda s: _fast_cons(feed_rate=HALF_FEED[s.aspect_ratio])(s)),
+                           _fed(_fast_cons(), 0.5)),
     "fast-cons-fall-halffeed": ("fast-cons-fall fed at the rate of fast-cons-halffeed",
-                                lambda s: _fast_cons(**{**FALL, "feed_rate":
-                                                        HALF_FEED[s.aspect_ratio]})(s)),
+                                _fed(_fast_cons(**FALL), 0.5)),
     "paper-cons-halffeed": ("paper-cons fed at half the rate the room check lets through: the "
-                            "reference of fast-cons-halffeed",
-                            lambda s: _paper(tangential_spring="conservative",
-                                             feed_rate=HALF_FEED[s.aspect_ratio])(s)),
+                            "reference of fast-cons-halffeed", _fed(_paper_cons(), 0.5)),
     "paper-cons-quarterfeed": ("paper-cons fed at a quarter of the rate the room check lets "
                                "through: the reference of fast-cons-quarterfeed",
-                               lambda s: _paper(tangential_spring="conservative",
-                                                feed_rate=HALF_FEED[s.aspect_ratio] / 2.0)(s)),
+                               _fed(_paper_cons(), 0.25)),
     "fast-cons-quarterfeed": ("fast-cons fed at a quarter of the rate the room check lets "
-                              "through", lambda s: _fast_cons(
-                                  feed_rate=HALF_FEED[s.aspect_ratio] / 2.0)(s)),
+                              "through", _fed(_fast_cons(), 0.25)),
     "fast-cons-eighthfeed": ("fast-cons fed at an eighth of the rate the room check lets "
-                             "through", lambda s: _fast_cons(
-                                 feed_rate=HALF_FEED[s.aspect_ratio] / 4.0)(s)),
+                             "through", _fed(_fast_cons(), 0.125)),
     "fast-cons-v05": (f"fast-cons with every grain released at {RELEASE:g} m/s downwards",
                       _fast_cons(release_speed=RELEASE)),
     "fast-cons-w20": (f"fast-cons in a box {WIDE:g} d wide, {WIDE / 8:g}x the grains (the same "
