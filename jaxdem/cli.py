@@ -53,13 +53,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _field_help() -> dict:
-    """``name: description`` lines of the Scene docstring."""
-    out = {}
+    """Each field's description in the Scene docstring (``name: text`` at the fields'
+    indentation, with its deeper-indented continuation lines), as one line."""
+    names = {f.name for f in dataclasses.fields(Scene)}
+    out, current, indent = {}, None, None
     for line in (Scene.__doc__ or "").splitlines():
+        depth = len(line) - len(line.lstrip())
         m = re.match(r"\s+(\w+): (.*)", line)
-        if m and m.group(1) in {f.name for f in dataclasses.fields(Scene)}:
-            out[m.group(1)] = m.group(2).replace("%", "%%")
-    return out
+        if m and m.group(1) in names and depth == (indent or depth):
+            indent, current = depth, m.group(1)
+            out[current] = m.group(2)
+        elif current is not None and line.strip() and depth > indent:
+            out[current] += " " + line.strip()
+        else:
+            current = None
+    return {name: text.replace("%", "%%") for name, text in out.items()}
 
 
 def _add_scene_options(parser: argparse.ArgumentParser):
@@ -141,8 +149,10 @@ def _parse_value(field, raw):
 
 def scene_from_args(args) -> Scene:
     """The scene: the preset (``--preset``, else the config's ``preset`` key, else
-    ``"fast"``), overridden by ``--config`` (if any), overridden by the scene options."""
-    from .protocol.presets import preset_fields
+    ``"fast"``), overridden by ``--config`` (if any), overridden by the scene options; a
+    feed given in one form (``--feed-rate``, ``--feed-number``) replaces the other
+    (:func:`jaxdem.protocol.presets.overridden`)."""
+    from .protocol.presets import overridden, preset_fields
 
     data, preset = {}, getattr(args, "preset", None)
     if args.config:
@@ -156,11 +166,10 @@ def scene_from_args(args) -> Scene:
         named = data.pop("preset", None)
         preset = preset or named
         data = coerce_fields(Scene, data, args.config)
-    for f in dataclasses.fields(Scene):
-        raw = getattr(args, f.name)
-        if raw is not None:
-            data[f.name] = _parse_value(f, raw)
-    return Scene(**{**preset_fields(preset or "fast", data.get("bond_number", 0.0)), **data})
+    options = {f.name: _parse_value(f, getattr(args, f.name))
+               for f in dataclasses.fields(Scene) if getattr(args, f.name) is not None}
+    data = overridden(data, options)
+    return Scene(**overridden(preset_fields(preset or "fast", data.get("bond_number", 0.0)), data))
 
 
 def _optional_module(name: str):

@@ -133,10 +133,13 @@ def deposit(args) -> int:
     ts = time_step(scene)
     if not args.resume:
         from .protocol.presets import projection
+        from .protocol.scales import feed_number, feed_rate
 
         plan = projection(scene)
         print(f"projected: at most {plan.steps:,} steps ({plan.simulated:.3g} s simulated at dt = "
-              f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores", flush=True)
+              f"{ts.dt:.3g} s), about {_duration(plan.wall)} on two cores; feed scheduled at "
+              f"{feed_rate(scene):.3g} grains/s (feed number {feed_number(scene):.2g})",
+              flush=True)
     bar = None if args.no_progress else progress_bar(scene.n_grains, ts.dt)
     record, last = _boundary_recorder(bar)
     recorder = None  # the run's frames (jaxdem.io.frames), set below

@@ -194,6 +194,31 @@ def test_kill_and_resume_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
     _assert_same_run(ref_out, out)
 
 
+def test_checkpoint_written_before_a_scene_field_existed_resumes_the_same_scene(fresh,
+                                                                                 tmp_path):
+    """A checkpoint whose configuration has no ``feed_number`` (written before the field
+    existed) resumes the scene that leaves it at its default, and refuses one fed by a
+    feed number instead, naming the first field that differs."""
+    path = str(tmp_path / "c.ckpt")
+    checkpoint.save(path, fresh, TINY)
+    with np.load(path) as npz:
+        kept = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(kept["meta"]))
+    older = "".join(line for line in meta["config"].splitlines(keepends=True)
+                    if not line.startswith("feed_number ="))
+    assert older != meta["config"]
+    meta["config"] = older
+    meta["config_hash"] = checkpoint.hashlib.sha256(older.encode()).hexdigest()
+    kept["meta"] = np.array(json.dumps(meta))
+    with open(path, "wb") as fh:
+        np.savez(fh, **kept)
+    assert checkpoint.check_config(path, TINY).steps == (0,)
+    with pytest.raises(ConfigError, match="another configuration: feed_rate is 3000.0 there"):
+        checkpoint.check_config(path, TINY.replace(feed_rate=0.0, feed_number=0.1))
+    with pytest.raises(ConfigError, match="another configuration: mu"):
+        checkpoint.check_config(path, TINY.replace(mu=0.3))
+
+
 def test_checkpoint_of_an_older_version_gains_the_new_leaves(fresh, tmp_path):
     """Leaves added since (quench, stalled-feed guard) take the values that reproduce
     the older engine: the quench off, a stall counted from the resume, the elongation

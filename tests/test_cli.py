@@ -147,6 +147,20 @@ def test_help_exits_0(capsys):
         assert flag in out, flag
 
 
+def test_each_options_help_is_its_fields_whole_description():
+    """From the Scene docstring, continuation lines included; a line that goes on with
+    another field's name followed by a colon ("... its\n insertion: in a tall box")
+    stays in the description it belongs to."""
+    import dataclasses
+
+    helps = cli._field_help()
+    assert set(helps) == {f.name for f in dataclasses.fields(Scene)}
+    assert helps["insertion"].startswith('``"top"`` (released at rest')
+    assert "fall through the empty box is not simulated" in helps["insertion"]
+    assert helps["feed_rate"].endswith("or the default low rate where that is 0 too.")
+    assert "in a tall box the last grain's fall" in helps["max_relax_time"]
+
+
 def test_every_scene_field_has_an_option():
     scene = cli.scene_from_args(cli.build_parser().parse_args(
         ["deposit", "--out", "x.h5", "--aspect", "5", "--no-wall-cohesion", "--n-grains", "12",

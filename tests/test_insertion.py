@@ -13,7 +13,7 @@ import pytest
 import jaxdem as jd
 from jaxdem.protocol.model import prepare_deposition
 from jaxdem.run.runner import Runner
-from jaxdem.protocol.scales import box_geometry, release_height
+from jaxdem.protocol.scales import box_geometry, feed_number, feed_rate, release_height
 from jaxdem.protocol.scene import ConfigError
 
 BASE = dict(aspect_ratio=2.0, n_grains=1, insert_speed=0.0, box_height=60.0, drop_height=3.0,
@@ -67,8 +67,6 @@ def test_release_speed_is_a_fall_from_higher_up():
     speed = lambda lowest: -math.sqrt(v0 * v0 + 2 * g * (release - lowest) * w)  # noqa: E731
     for y, v, t in _flight(top.replace(insertion="fall"), [1, 2]):
         assert v == pytest.approx(speed(y), rel=1e-3)
-    with pytest.raises(ConfigError, match="release_speed"):
-        jd.Scene(release_speed=-1.0)
 
 
 def test_fall_insertion_geometry_and_validation():
@@ -96,3 +94,25 @@ def test_fall_insertion_feeds_faster_than_the_top_band_allows():
     print(f"\n[measured] 15 grains inserted by step {end} (fall); "
           f"{int(top.state.feed.inserted[0])} by step {int(top.steps[0])} (top)")
     assert int(top.state.feed.inserted[0]) < 15
+
+
+def test_feed_number_is_the_rise_of_the_fed_area_in_units_of_sqrt_g_d_w():
+    """``feed_number = Q A / (W sqrt(g d w))``, by hand: d = 10 rods 5 mm wide (area
+    ``(9 + pi/4) w^2``) in a box 8 d = 0.4 m wide, g = 10 m/s^2 (``sqrt(g d w)`` =
+    ``sqrt(0.5)`` m/s): 0.1 is 115.6 grains/s. The same number feeds d = 2 grains in a
+    box 20 d wide at the rate that raises their area as fast, and the deposition's
+    insertion interval is the one of that rate given in grains per second."""
+    rods = jd.Scene(aspect_ratio=10.0, box_width_factor=8.0, feed_number=0.1)
+    by_hand = 0.1 * 0.4 * math.sqrt(0.5) / ((9.0 + math.pi / 4.0) * 5e-3 ** 2)
+    assert feed_rate(rods) == pytest.approx(by_hand, rel=1e-12)
+    assert by_hand == pytest.approx(115.6, abs=0.05)
+    assert feed_number(rods) == pytest.approx(0.1, rel=1e-12)
+    disks = jd.Scene(aspect_ratio=2.0, box_width_factor=20.0, feed_number=0.1, n_grains=4)
+    rise = feed_rate(disks) * disks.grain_area * 5e-3 ** 2 / (40.0 * 5e-3)  # [m/s]
+    assert rise == pytest.approx(0.1 * math.sqrt(10.0 * 2.0 * 5e-3), rel=1e-12)
+    as_rate = disks.replace(feed_number=0.0, feed_rate=feed_rate(disks))
+    assert (int(prepare_deposition(disks).params.feed_interval)
+            == int(prepare_deposition(as_rate).params.feed_interval) > 1)
+    # the default low rate, stated as a feed number: 0.079 at d = 2, 0.017 at d = 10
+    assert feed_number(jd.Scene(aspect_ratio=2.0)) == pytest.approx(
+        0.25 * (1.0 + math.pi / 4.0) / (math.sqrt(2.0) * 2.0 ** 2), rel=1e-12)

@@ -1,34 +1,31 @@
 """Outputs that cannot be written and files that are not ours, through the command line.
 
-Every case runs ``jaxdem`` in a subprocess (``python -c HARNESS``: the command
-line's ``main`` with a compile-event listener, as tests/test_cli.py uses, that
-prints how many compilations happened). An output that cannot be created and
-an input that is not a jaxdem result or checkpoint must give exit status 2,
-one line on stderr naming the option or the file, no traceback; an output
-case must also compile nothing and leave no file behind. A result whose write
-fails at the end (a writer that raises "No space left on device") leaves a
-checkpoint from which ``--resume`` writes the result without stepping.
+Every case runs the command line's ``main`` in this process (as tests/test_cli.py
+does), with a compile-event listener that counts how many compilations happened and,
+where nothing may compile, JAX's caches cleared first. An output that cannot be
+created and an input that is not a jaxdem result or checkpoint must give exit status
+2, one line on stderr naming the option or the file, no traceback; an output case
+must also compile nothing and leave no file behind. A result whose write fails at
+the end (a writer that raises "No space left on device") leaves a checkpoint from
+which ``--resume`` writes the result without stepping.
 
-Scenes are tiny (4 grains, 0.002 s); subprocesses share the persistent
-compilation cache of tests/conftest.py.
+Scenes are tiny (4 grains, 0.002 s).
 """
 
 import errno
 import json
 import os
-import subprocess
-import sys
 
 import h5py
+import jax
+import jax.monitoring
 import numpy as np
 import pytest
 
-from jaxdem.run import checkpoint
+from jaxdem.cli import main
+from jaxdem.run import checkpoint, runner
 from jaxdem.io import outputs, results as io
 from jaxdem.protocol.scene import ConfigError
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CACHE = os.path.join(ROOT, ".pytest_cache", "jax")
 
 SCENE = ["--aspect", "2", "--bond", "0", "--particles", "4", "--seed", "3", "--insertion",
          "surface", "--drop-height", "2", "--feed-rate", "3000", "--k-n", "100",
@@ -49,48 +46,45 @@ aspect_ratio = [2.0]
 workers = 1
 """
 
-# the command line, counting compilations; FAIL_WRITE: the result writer raises
-# ENOSPC; NO_STEPPING: integrating a chunk is an error
-HARNESS = r"""
-import errno, os, sys
-import jax.monitoring
-
-compiles = []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda event, duration, **kw: compiles.append(event)
-    if event.startswith("/jax/core/compile") else None)
-if os.environ.get("FAIL_WRITE"):
-    from jaxdem.io import results as io
-
-    def full(path, **kwargs):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
-
-    io.write_result = full
-if os.environ.get("NO_STEPPING"):
-    from jaxdem.run import runner
-
-    def refuse(self, length):
-        raise AssertionError("a chunk was integrated")
-
-    runner.Runner._chunk = refuse
-from jaxdem.cli import main
-
-code = main(sys.argv[1:])
-sys.stdout.write(f"\ncompiles {len(compiles)}\n")
-sys.exit(code)
-"""
+def _full(*args, **kwargs):
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), args[0] if args else None)
 
 
-def jaxdem(cwd, *argv, **env):
-    """Run ``jaxdem ARGV`` in ``cwd``: (exit status, stderr lines, compilations, stdout)."""
-    environ = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=CACHE,
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-                   PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]), **env)
-    proc = subprocess.run([sys.executable, "-c", HARNESS, *map(str, argv)], cwd=cwd,
-                          capture_output=True, text=True, timeout=600, env=environ)
-    tail = proc.stdout.strip().splitlines()
-    compiles = int(tail[-1].split()[1]) if tail and tail[-1].startswith("compiles ") else -1
-    return proc.returncode, proc.stderr.strip().splitlines(), compiles, proc.stdout
+def _refuse(self, length):
+    raise AssertionError("a chunk was integrated")
+
+
+@pytest.fixture
+def jaxdem(monkeypatch, capfd):
+    """``jaxdem(cwd, *argv, FAIL_WRITE=..., NO_STEPPING=...)`` runs the command line's
+    ``main`` in ``cwd``, in this process: (exit status, stderr lines, compilations,
+    stdout). Unless it is to write (FAIL_WRITE: the result writer raises ENOSPC) or
+    resume (NO_STEPPING: integrating a chunk is an error), JAX's caches are cleared
+    first, so a command that compiles anything counts it as a fresh process would."""
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event.startswith("/jax/core/compile"):
+            compiles.append(event)
+
+    def run(cwd, *argv, FAIL_WRITE=None, NO_STEPPING=None):
+        with monkeypatch.context() as patch:
+            patch.chdir(cwd)
+            if FAIL_WRITE:
+                patch.setattr(io, "write_result", _full)
+            if NO_STEPPING:
+                patch.setattr(runner.Runner, "_chunk", _refuse)
+            if not (FAIL_WRITE or NO_STEPPING):
+                jax.clear_caches()
+            capfd.readouterr()
+            start = len(compiles)
+            code = main([str(a) for a in argv])
+            out, err = capfd.readouterr()
+        return code, err.strip().splitlines(), len(compiles) - start, out
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    yield run
+    jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def listing(root):
@@ -167,7 +161,7 @@ OUTPUTS = {
 
 
 @pytest.mark.parametrize("case", list(OUTPUTS))
-def test_an_output_that_cannot_be_created_is_refused_before_compiling(work, case):
+def test_an_output_that_cannot_be_created_is_refused_before_compiling(jaxdem, work, case):
     argv, words = OUTPUTS[case]
     (work / "blocked.h5.ckpt").mkdir()
     (work / "p.h5.parts.npz").mkdir()
@@ -180,7 +174,7 @@ def test_an_output_that_cannot_be_created_is_refused_before_compiling(work, case
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,
                     reason="needs POSIX permissions that apply (not root)")
-def test_a_directory_without_write_permission_is_refused(work):
+def test_a_directory_without_write_permission_is_refused(jaxdem, work):
     locked = work / "locked"
     locked.mkdir()
     locked.chmod(0o555)
@@ -214,7 +208,7 @@ RESULT_KINDS = {"junk": "not an HDF5 file", "foreign": "not a jaxdem result",
 
 
 @pytest.mark.parametrize("kind", list(RESULT_KINDS))
-def test_plot_refuses_a_file_that_is_not_a_readable_result(work, kind):
+def test_plot_refuses_a_file_that_is_not_a_readable_result(jaxdem, work, kind):
     name = _bad_result(work, kind)
     code, err, compiles, _ = jaxdem(work, "plot", name, "--out", "figs")
     assert_refused(code, err, name, RESULT_KINDS[kind])
@@ -239,7 +233,7 @@ ARCHIVE_KINDS = {"junk": "not an .npz archive", "result": "HDF5 file",
 
 
 @pytest.mark.parametrize("kind", list(ARCHIVE_KINDS))
-def test_deposit_resume_refuses_a_checkpoint_that_is_not_ours(work, kind):
+def test_deposit_resume_refuses_a_checkpoint_that_is_not_ours(jaxdem, work, kind):
     _bad_archive(work / "x.h5.ckpt", kind, checkpoint.FORMAT)
     code, err, compiles, _ = jaxdem(work, "deposit", *SCENE, "--out", "x.h5", "--resume")
     assert_refused(code, err, "x.h5.ckpt", ARCHIVE_KINDS[kind])
@@ -247,7 +241,7 @@ def test_deposit_resume_refuses_a_checkpoint_that_is_not_ours(work, kind):
 
 
 @pytest.mark.parametrize("kind", list(ARCHIVE_KINDS))
-def test_sweep_resume_refuses_a_parts_file_that_is_not_ours(work, kind):
+def test_sweep_resume_refuses_a_parts_file_that_is_not_ours(jaxdem, work, kind):
     from jaxdem.run.sweep import PARTS_FORMAT
 
     _bad_archive(work / "s.h5.parts.npz", kind, PARTS_FORMAT)
@@ -258,7 +252,7 @@ def test_sweep_resume_refuses_a_parts_file_that_is_not_ours(work, kind):
 
 # ---- the write fails at the end: the state is kept, --resume writes it ------------------
 
-def test_deposit_whose_result_cannot_be_written_keeps_a_checkpoint_to_resume(work):
+def test_deposit_whose_result_cannot_be_written_keeps_a_checkpoint_to_resume(jaxdem, work):
     code, err, _, _ = jaxdem(work, "deposit", *SCENE, "--out", "x.h5", FAIL_WRITE="1")
     assert code == 1, err
     assert not any("Traceback" in line for line in err), err
@@ -276,7 +270,7 @@ def test_deposit_whose_result_cannot_be_written_keeps_a_checkpoint_to_resume(wor
     assert not (work / "x.h5.ckpt").exists()
 
 
-def test_sweep_whose_result_cannot_be_written_keeps_its_parts_to_resume(work):
+def test_sweep_whose_result_cannot_be_written_keeps_its_parts_to_resume(jaxdem, work):
     code, err, _, _ = jaxdem(work, "sweep", "s.toml", "--out", "s.h5", "--no-progress",
                              FAIL_WRITE="1")
     assert code == 1, err

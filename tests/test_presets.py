@@ -67,6 +67,29 @@ def test_command_line_starts_from_the_fast_preset_unless_told(tmp_path):
         parse("--config", str(bad))
 
 
+def test_a_feed_number_replaces_the_presets_feed_on_every_path(tmp_path):
+    """The fast preset feeds in grains per second; a feed number given on the command
+    line, in a scene file, in a sweep file or to ``preset_scene`` replaces it (a scene
+    takes one form of the feed, not both), and a rate replaces a number."""
+    from jaxdem.protocol.scales import feed_number, feed_rate
+
+    assert preset_scene("fast").feed_rate > 0
+    by_number = preset_scene("fast", aspect_ratio=10.0, feed_number=0.1)
+    assert by_number.feed_rate == 0.0 and feed_number(by_number) == pytest.approx(0.1)
+    assert parse("--aspect", "10", "--feed-number", "0.1") == by_number
+    config = tmp_path / "s.toml"
+    config.write_text("aspect_ratio = 10.0\nfeed_number = 0.1\n")
+    assert parse("--config", str(config)) == by_number
+    assert parse("--config", str(config), "--feed-rate", "50") == preset_scene(
+        "fast", aspect_ratio=10.0, feed_rate=50.0)
+    sweep = parse_sweep('[scene]\npreset = "fast"\nfeed_number = 0.1\n'
+                        '[grid]\naspect_ratio = [2, 10]\n')
+    assert sweep.scenes[1] == by_number
+    assert [round(feed_rate(s), 1) for s in sweep.scenes] == [56.7, 115.6]
+    with pytest.raises(ConfigError, match="feed_number"):
+        preset_scene("paper", feed_rate=50.0, feed_number=0.1)
+
+
 def test_projection_of_the_papers_grid_point_and_of_a_fast_run():
     paper = projection(preset_scene("paper", aspect_ratio=2.0, n_grains=6000))
     fast = projection(preset_scene("fast", aspect_ratio=3.0, n_grains=300))

@@ -27,7 +27,7 @@ def refused(field, make):
     ("kt_over_kn", -0.1), ("gamma_t", -1.0), ("gamma_n_over_gamma_t", -3.0),
     ("cohesion_range", -1e-4), ("skin", 0.0), ("dt", -1e-6), ("dt_fraction", 0.0),
     ("box_width_factor", 0.0), ("box_width_factor", 1.0),  # box narrower than a grain
-    ("drop_height", 0.0), ("insert_speed", -0.1), ("release_speed", -0.5),
+    ("drop_height", 0.0), ("feed_number", -0.1), ("insert_speed", -0.1), ("release_speed", -0.5),
     ("relax_threshold", 0.0),
     ("max_relax_time", -1.0), ("neighbor_capacity", -1), ("chunk_steps", 0), ("seed", -1),
     ("integrator", "euler"), ("insertion", "side"), ("dtype", "float16"),
@@ -38,7 +38,7 @@ def test_out_of_range_values_are_refused(field, value):
 
 FLOAT_FIELDS = ["aspect_ratio", "bond_number", "width", "density", "k_n", "kt_over_kn", "gamma_t",
                 "gamma_n_over_gamma_t", "mu", "cohesion_range", "gravity", "box_width_factor",
-                "box_height", "feed_rate", "drop_height", "insert_speed", "release_speed",
+                "box_height", "feed_rate", "feed_number", "drop_height", "insert_speed", "release_speed",
                 "relax_threshold",
                 "max_relax_time", "dt", "dt_fraction", "skin", "checkpoint_seconds"]
 
@@ -48,6 +48,11 @@ FLOAT_FIELDS = ["aspect_ratio", "bond_number", "width", "density", "k_n", "kt_ov
 def test_non_finite_values_are_refused(field, value):
     msg = refused(field, lambda: Scene(**{field: value}))
     assert "finite" in msg or ">" in msg
+
+
+def test_a_feed_given_both_as_a_rate_and_as_a_number_is_refused():
+    msg = refused("feed_number", lambda: Scene(feed_rate=100.0, feed_number=0.1))
+    assert "not both" in msg
 
 
 @pytest.mark.parametrize("field,value", [

@@ -93,12 +93,25 @@ def preset_fields(name: str, bond_number: float = 0.0) -> dict:
 
 PRESETS = {"paper": PAPER, "fast": dict(PAPER, **FAST_PROTOCOL)}
 
+# the two forms of a scene's feed (Scene: set one, not both)
+_FEED_FORMS = (("feed_rate", "feed_number"), ("feed_number", "feed_rate"))
+
+
+def overridden(preset: dict, fields: dict) -> dict:
+    """A preset's fields with ``fields`` over them. A feed given in one form (grains per
+    second or feed number) replaces the preset's feed in the other form too."""
+    merged = {**preset, **fields}
+    for form, other in _FEED_FORMS:
+        if form in fields and other not in fields:
+            merged[other] = 0.0
+    return merged
+
 
 def preset_scene(name: str, **fields) -> Scene:
     """A :class:`Scene` from a preset, ``fields`` overriding it."""
     bond = fields.get("bond_number", 0.0)
     bond = bond if isinstance(bond, (int, float)) else 0.0  # Scene names a bad value
-    return Scene(**{**preset_fields(name, bond), **fields})
+    return Scene(**overridden(preset_fields(name, bond), fields))
 
 
 # ---- what a run costs ---------------------------------------------------------------

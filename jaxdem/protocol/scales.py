@@ -80,13 +80,32 @@ def fall_steps(scene: Scene, dt: float) -> int:
     return math.ceil(FALL_MARGIN * math.sqrt(2.0 * top / scene.gravity) / dt)
 
 
+def _fall_speed(scene: Scene) -> float:
+    """``sqrt(g d w)`` [m/s], the feed number's unit of speed."""
+    return math.sqrt(scene.gravity * scene.aspect_ratio * scene.width)
+
+
 def feed_rate(scene: Scene) -> float:
-    """Grains inserted per second: ``Scene.feed_rate``, or the default low rate of a
-    quarter of a row of grains (``W / d``) per fall time over one grain length."""
+    """Grains inserted per second: ``Scene.feed_rate``; or ``Scene.feed_number``'s rate,
+    ``feed_number W sqrt(g d w) / A``; or the default low rate of a quarter of a row of
+    grains (``W / d``) per fall time over one grain length."""
     if scene.feed_rate > 0:
         return scene.feed_rate
+    w = scene.width
+    if scene.feed_number > 0:
+        return (scene.feed_number * scene.box_width * w * _fall_speed(scene)
+                / (scene.grain_area * w * w))
     return 0.25 * (scene.box_width / scene.aspect_ratio) / math.sqrt(
-        2.0 * scene.aspect_ratio * scene.width / scene.gravity)
+        2.0 * scene.aspect_ratio * w / scene.gravity)
+
+
+def feed_number(scene: Scene) -> float:
+    """The scene's scheduled feed as a feed number, ``Q A / (W sqrt(g d w))`` (see
+    :class:`Scene`): what :func:`feed_rate` schedules, which the room check may hold
+    back (an 8 d box released from the top band takes at most about 0.42)."""
+    w = scene.width
+    return (feed_rate(scene) * scene.grain_area * w * w
+            / (scene.box_width * w * _fall_speed(scene)))
 
 
 def dynamic_overlap(k: float, force: float, m_pair: float, speed: float) -> float:

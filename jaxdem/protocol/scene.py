@@ -60,7 +60,18 @@ class Scene:
         box_height: height of the insertion band above the bottom [w]; 0 picks it
             from the expected pile height.
     Deposition:
-        feed_rate: grains inserted per second; 0 picks the default low rate.
+        feed_rate: grains inserted per second; 0 picks ``feed_number``'s rate, or the
+            default low rate where that is 0 too.
+        feed_number: the feed as a dimensionless number (0: not used; set it or
+            ``feed_rate``, not both): the grain area fed per second and unit box
+            width, over ``sqrt(g d w)``, ``Q A / (W sqrt(g d w))`` with ``Q`` grains per
+            second of area ``A``. It is the speed at which the pile's solid area
+            rises, in units of the speed of a fall through a grain length (up to
+            ``sqrt 2``), so the same number feeds boxes of every width and grains of
+            every shape alike. Grains released at rest from the top band of a box 8 d
+            wide enter at most at about 0.42 (the room check's limit, measured at d =
+            2 and 10); the README's fidelity table measures how ``S`` at d = 10 depends
+            on it (:func:`jaxdem.protocol.scales.feed_number`).
         insertion: ``"top"`` (released at rest from a band at the top of the box,
             as the paper), ``"surface"`` (at rest, a fixed ``drop_height`` above
             the current surface) or ``"fall"`` (``drop_height`` above the surface,
@@ -142,6 +153,7 @@ class Scene:
     box_width_factor: float = 20.0
     box_height: float = 0.0
     feed_rate: float = 0.0
+    feed_number: float = 0.0
     insertion: str = "top"
     drop_height: float = 10.0
     insert_speed: float = 0.1
@@ -271,9 +283,11 @@ def _validate(s: Scene):
                  "skin", "relax_threshold"):
         _require(getattr(s, name) > 0.0, f"{name}: must be > 0, got {getattr(s, name)}")
     for name in ("kt_over_kn", "gamma_t", "gamma_n_over_gamma_t", "mu", "cohesion_range",
-                 "box_height", "feed_rate", "insert_speed", "release_speed", "max_relax_time",
-                 "dt", "checkpoint_seconds"):
+                 "box_height", "feed_rate", "feed_number", "insert_speed", "release_speed",
+                 "max_relax_time", "dt", "checkpoint_seconds"):
         _require(getattr(s, name) >= 0.0, f"{name}: must be >= 0, got {getattr(s, name)}")
+    _require(s.feed_rate == 0.0 or s.feed_number == 0.0,
+             f"feed_number: set feed_rate ({s.feed_rate} grains/s) or feed_number, not both")
     _require(s.quench_damping >= 1.0, f"quench_damping: must be >= 1, got {s.quench_damping}")
     _require(s.quench_after >= 0.0, f"quench_after: must be >= 0 [s], got {s.quench_after}")
     _require(0.0 <= s.quench_local_damping < 1.0,

@@ -37,6 +37,10 @@ from ..protocol.scene import ConfigError, Scene, dump_toml
 
 FORMAT = "jaxdem-checkpoint-1"
 HOST_ONLY = ("checkpoint_seconds",)  # scene fields that cannot change the trajectory
+# scene fields added since checkpoints were first written whose default is what the
+# versions before them did: a checkpoint written without one resumes the scene that
+# leaves it at its default
+ADDED_FIELDS = ("feed_number",)
 SUFFIX = ".ckpt"
 
 
@@ -45,19 +49,30 @@ def checkpoint_path(out: str) -> str:
     return str(out) + SUFFIX
 
 
-def config_text(config) -> str:
-    """Canonical configuration text: a Scene without :data:`HOST_ONLY` fields, or the text."""
+def config_text(config, without: tuple = ()) -> str:
+    """Canonical configuration text: a Scene without :data:`HOST_ONLY` fields (nor the
+    fields named in ``without``), or the text."""
     if isinstance(config, Scene):
         data = dataclasses.asdict(config)
-        for name in HOST_ONLY:
+        for name in HOST_ONLY + tuple(without):
             data.pop(name, None)
         return dump_toml(data)
     return str(config)
 
 
-def config_hash(config) -> str:
+def config_hash(config, without: tuple = ()) -> str:
     """SHA-256 (hex) of :func:`config_text`."""
-    return hashlib.sha256(config_text(config).encode()).hexdigest()
+    return hashlib.sha256(config_text(config, without).encode()).hexdigest()
+
+
+def _same_as_before(header_hash: str, config) -> bool:
+    """``config`` is the scene of a checkpoint written before :data:`ADDED_FIELDS`
+    existed: those it leaves at their defaults left out, the hashes agree."""
+    if not isinstance(config, Scene):
+        return False
+    defaults = {f.name: f.default for f in dataclasses.fields(Scene)}
+    unset = tuple(name for name in ADDED_FIELDS if getattr(config, name) == defaults[name])
+    return bool(unset) and header_hash == config_hash(config, unset)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,7 +331,8 @@ def check_config(path: str, config) -> Header:
     """The checkpoint's header, or :class:`ConfigError` (one line) if it was made
     from another configuration than ``config`` (a Scene or TOML text)."""
     header = read_header(path)
-    if header.config_hash != config_hash(config):
+    if header.config_hash != config_hash(config) and not _same_as_before(header.config_hash,
+                                                                         config):
         raise ConfigError(f"resume: {path} was written for another configuration: "
                           f"{_difference(header.config, config)}")
     from .. import __version__

@@ -28,6 +28,7 @@ import itertools
 import sys
 from dataclasses import dataclass
 
+from ..protocol.presets import overridden
 from ..protocol.scene import ConfigError, Scene, coerce_fields
 
 if sys.version_info >= (3, 11):
@@ -152,7 +153,7 @@ def parse_sweep(text: str, where: str = "sweep") -> Sweep:
     for point in grid_points(axes):
         fields = {**shared, **point}
         try:
-            scenes.append(Scene(**{**preset(fields.get("bond_number", 0.0)), **fields}))
+            scenes.append(Scene(**overridden(preset(fields.get("bond_number", 0.0)), fields)))
         except ConfigError as exc:
             desc = ", ".join(f"{k}={v!r}" for k, v in point.items())
             raise ConfigError(f"{where}: grid point ({desc}): {exc}") from None
