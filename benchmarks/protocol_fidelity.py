@@ -77,7 +77,8 @@ LOCAL = dict(quench_after=0.05, quench_local_damping=0.7)
 # higher, and a band that clears sooner (the room-limited feed 2.8x at d = 2, 1.5x at d = 10)
 RELEASE = 0.5
 # [grains/s] half the top insertion's room-limited feed, measured in the 8 d box (fast-cons
-# scenes, released at rest: 120 grains at d = 2 in 0.506 s, 300 at d = 10 in 0.613 s)
+# scenes, released at rest: 120 grains at d = 2 in 0.506 s, 300 at d = 10 in 0.613 s); as
+# feed numbers (Scene.feed_number, jaxdem.protocol.scales.feed_number) 0.21 at both
 HALF_FEED = {2.0: 118.0, 10.0: 245.0}
 
 
@@ -201,6 +202,10 @@ ROWS = {
     "paper-cons-quarterfeed": ("paper-cons fed at a quarter of the rate the room check lets "
                                "through: the reference of fast-cons-quarterfeed",
                                _fed(_paper_cons(), 0.25)),
+    "paper-local-cons-dt10-quarterfeed": ("paper-local-cons-dt10 fed at a quarter of the rate "
+                                          "the room check lets through: the fast protocol at "
+                                          "cohesive points at the feed of fast-cons-quarterfeed",
+                                          _fed(_paper_cons(dt_fraction=10.0, **LOCAL), 0.25)),
     "fast-cons-quarterfeed": ("fast-cons fed at a quarter of the rate the room check lets "
                               "through", _fed(_fast_cons(), 0.25)),
     "fast-cons-eighthfeed": ("fast-cons fed at an eighth of the rate the room check lets "
