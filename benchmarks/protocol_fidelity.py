@@ -170,10 +170,10 @@ ROWS = {
                        lambda s: _paper(tangential_spring="conservative", box_width_factor=WIDE,
                                         n_grains=_wider(s))(s)),
     "fast-cons-damped": ("fast-cons with gamma_t = 3000 1/s and no quench (the damping of "
-                         "sweeps/quick.toml: restitution 0.4-0.8 instead of 0.99)",
+                         "sweeps/quick-damped.toml: restitution 0.4-0.8 instead of 0.99)",
                          _fast_cons(gamma_t=3000.0, quench_damping=1.0)),
     "fast-cons-surface2": ("fast-cons dropped 2 w above the surface instead of released at the "
-                           "top of the box (the insertion of sweeps/quick.toml)",
+                           "top of the box (the insertion of sweeps/quick-damped.toml)",
                            _fast_cons(insertion="surface", drop_height=2.0)),
     "fast-cons-surface10": ("fast-cons dropped 10 w above the surface instead of released at "
                             "the top of the box",

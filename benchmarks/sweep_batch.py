@@ -1,6 +1,6 @@
 """Batch efficiency: a sweep grid as batches against its scenes one by one.
 
-    python benchmarks/sweep_batch.py --full [--sweep sweeps/quick.toml]
+    python benchmarks/sweep_batch.py --full [--sweep sweeps/quick-damped.toml]
     python benchmarks/sweep_batch.py [--steps 2000]        # fixed horizon, a minute
 
 Same process, one after another:
@@ -136,7 +136,7 @@ def full(sweep, modes, keep=None):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sweep", default="sweeps/quick.toml")
+    p.add_argument("--sweep", default="sweeps/quick-damped.toml")
     p.add_argument("--full", action="store_true", help="whole depositions")
     p.add_argument("--modes", default="one-by-one,workers,shape,grid",
                    help="with --full: comma-separated subset of one-by-one, workers, shape, grid")

@@ -67,25 +67,32 @@ def test_command_line_starts_from_the_fast_preset_unless_told(tmp_path):
         parse("--config", str(bad))
 
 
-def test_a_feed_number_replaces_the_presets_feed_on_every_path(tmp_path):
-    """The fast preset feeds in grains per second; a feed number given on the command
-    line, in a scene file, in a sweep file or to ``preset_scene`` replaces it (a scene
-    takes one form of the feed, not both), and a rate replaces a number."""
+def test_a_feed_given_in_one_form_replaces_the_other_on_every_path(tmp_path):
+    """The fast preset feeds by a feed number; a rate given on the command line, in a
+    scene file, in a sweep file or to ``preset_scene`` replaces it, and a number given
+    over a file's rate replaces that rate (a scene takes one form of the feed, not
+    both)."""
+    from jaxdem.protocol.presets import FEED_NUMBER
     from jaxdem.protocol.scales import feed_number, feed_rate
 
-    assert preset_scene("fast").feed_rate > 0
-    by_number = preset_scene("fast", aspect_ratio=10.0, feed_number=0.1)
-    assert by_number.feed_rate == 0.0 and feed_number(by_number) == pytest.approx(0.1)
-    assert parse("--aspect", "10", "--feed-number", "0.1") == by_number
+    fast = preset_scene("fast", aspect_ratio=10.0)
+    assert fast.feed_rate == 0.0 and feed_number(fast) == pytest.approx(FEED_NUMBER)
+    by_rate = preset_scene("fast", aspect_ratio=10.0, feed_rate=50.0)
+    assert by_rate.feed_number == 0.0 and feed_rate(by_rate) == 50.0
+    assert parse("--aspect", "10", "--feed-rate", "50") == by_rate
     config = tmp_path / "s.toml"
-    config.write_text("aspect_ratio = 10.0\nfeed_number = 0.1\n")
-    assert parse("--config", str(config)) == by_number
-    assert parse("--config", str(config), "--feed-rate", "50") == preset_scene(
-        "fast", aspect_ratio=10.0, feed_rate=50.0)
-    sweep = parse_sweep('[scene]\npreset = "fast"\nfeed_number = 0.1\n'
+    config.write_text("aspect_ratio = 10.0\nfeed_rate = 50.0\n")
+    assert parse("--config", str(config)) == by_rate
+    by_number = preset_scene("fast", aspect_ratio=10.0, feed_number=0.2)
+    assert by_number.feed_rate == 0.0 and feed_number(by_number) == pytest.approx(0.2)
+    assert parse("--config", str(config), "--feed-number", "0.2") == by_number
+    assert parse("--aspect", "10", "--feed-number", "0.2") == by_number
+    sweep = parse_sweep('[scene]\npreset = "fast"\nfeed_rate = 50.0\n'
                         '[grid]\naspect_ratio = [2, 10]\n')
-    assert sweep.scenes[1] == by_number
-    assert [round(feed_rate(s), 1) for s in sweep.scenes] == [56.7, 115.6]
+    assert sweep.scenes[1] == by_rate
+    assert [feed_rate(s) for s in sweep.scenes] == [50.0, 50.0]
+    default = parse_sweep('[scene]\npreset = "fast"\n[grid]\naspect_ratio = [2, 10]\n')
+    assert [round(feed_rate(s), 1) for s in default.scenes] == [56.7, 115.6]
     with pytest.raises(ConfigError, match="feed_number"):
         preset_scene("paper", feed_rate=50.0, feed_number=0.1)
 
@@ -94,8 +101,11 @@ def test_projection_of_the_papers_grid_point_and_of_a_fast_run():
     paper = projection(preset_scene("paper", aspect_ratio=2.0, n_grains=6000))
     fast = projection(preset_scene("fast", aspect_ratio=3.0, n_grains=300))
     assert paper.steps > 5e7  # the slow feed over a 600 w fall at dt ~ 6e-7 s
-    assert fast.steps < 1e6
-    assert paper.wall > 1e3 * fast.wall
+    # the fast preset at d = 3 without cohesion: 300 grains fed at a feed number of 0.1
+    # (65 grains/s, 4.6 s), the fall and 1 s of allowance at dt = t_c / 20 of the 50x
+    # softened contact (3.3e-6 s): about 1.9e6 steps
+    assert 1.5e6 < fast.steps < 2.5e6
+    assert paper.wall > 300 * fast.wall
     assert math.isclose(paper.wall, paper.steps * 6000 / 0.5e6, rel_tol=1e-9)
 
 
@@ -108,7 +118,9 @@ def test_fast_and_paper_contact_report_the_same_deposit():
     ``2 v / (g (1 - e))``, 20 s at 1 m/s; in a pile, friction and collisions
     between grains dissipate far faster (the statistical comparison is
     ``benchmarks/protocol_fidelity.py``)."""
-    common = dict(aspect_ratio=2.0, n_grains=5, seed=4, max_relax_time=0.05, chunk_steps=5000)
+    # fed at 5000 grains/s (the five enter at once) to keep the test short
+    common = dict(aspect_ratio=2.0, n_grains=5, seed=4, max_relax_time=0.05, chunk_steps=5000,
+                  feed_rate=5000.0)
     fast = preset_scene("fast", **common)
     paper = fast.replace(k_n=1e3, gamma_t=1e2)
     reports = []

@@ -74,11 +74,13 @@ def simulation(name, **changes):
     if name == "deposition":
         soft = jd.preset_scene("fast", bond_number=0.0)
         # the preset's fields when the reference was written (its cohesive points have
-        # run at t_c / 10 with walls that do not attract since): the scene stays a test
-        # of the engine, not of the preset
+        # run at t_c / 10 with walls that do not attract since, and it feeds by a feed
+        # number with the paper's 1 s allowance): the scene stays a test of the engine,
+        # not of the preset
         scene = jd.preset_scene("fast", aspect_ratio=2.0, n_grains=40, bond_number=1e4,
                                 k_n=soft.k_n, gamma_t=soft.gamma_t, dt_fraction=20.0,
-                                wall_cohesion=True, **changes)
+                                wall_cohesion=True, feed_rate=5000.0, max_relax_time=0.4,
+                                **changes)
         return jd.prepare_deposition(scene)
     if name == "walls":
         scene = jd.Scene(aspect_ratio=10.0, box_width_factor=3.0, integrator="gear",

@@ -8,10 +8,10 @@ N/m^1.5, damping rates divided by ``50^(2/5) = 4.78``, so the restitution of
 every impact is the paper's, 0.99+), and with cohesion the paper's contact
 itself (:func:`contact_softening`); in both, grains released at the top of the
 box as in the paper, a box 8 d wide instead of 20 d whose side walls do not attract
-grains, a feed as fast as the room check allows, relaxation
-to 1e-6 of the peak kinetic energy within 0.4 s of the last grain's landing (the
-fall from the top of the box is not counted), then a quench (contact damping x 100 once
-settled) until the pile is static. A cohesive pile never meets the quench's kinetic
+grains, a feed number of 0.1 (``Scene.feed_number``, ``FEED_NUMBER``), relaxation
+to 1e-6 of the peak kinetic energy within the paper's 1 s of the last grain's landing
+(the fall from the top of the box is not counted), then a quench (contact damping x 100
+once settled) until the pile is static. A cohesive pile never meets the quench's kinetic
 threshold (its bonds ring), so with cohesion the quench starts 0.05 s after every
 grain has landed (touched something since its insertion) at the latest and adds
 Cundall's local damping, and the step is ``t_c / 10`` instead of the paper's ``t_c /
@@ -42,7 +42,20 @@ PAPER = dict(k_n=1e3, kt_over_kn=0.1, gamma_t=1e2, gamma_n_over_gamma_t=3.0,
 # walls do not attract grains (the paper's do): in a box 8 d wide, grains released at
 # the top stick to cohesive walls on their way down and bridge the box (a d = 10, Bo_g =
 # 1e4 pile of 294 rods grew into the insertion band); every fidelity row ran so.
-FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=5000.0, max_relax_time=0.4,
+#
+# The feed: a feed number of 0.1, about a quarter of what the room check lets through at
+# the top band of an 8 d box (0.42 at d = 2 and 10). The order of long rods follows the
+# feed down to about that rate and no further (fidelity rows fast-cons, -halffeed,
+# -quarterfeed, -eighthfeed at d = 10 without cohesion: S +0.33, +0.54, +0.65, +0.66; the
+# paper's contact +0.04, +0.42, +0.58 over the first three), so at 0.1 the packing no longer
+# depends on the feed, and it brings every cohesive d = 10 fidelity pile to rest (3 of 3,
+# 0 of 3 room-limited). The other way to flat long rods, the paper's 20 d box at the
+# room-limited feed (paper-cons-w20: S +0.31), costs as many rod-steps, only just meets
+# S >= 0.25, and was not measured with cohesion. The relaxation allowance is the paper's
+# 1 s (PAPER), no longer 0.4 s: at a feed number of 0.1 the quick grid's d = 10 pile
+# without cohesion came to rest 0.2 s after the 0.4 s.
+FEED_NUMBER = 0.1
+FAST_PROTOCOL = dict(box_width_factor=8.0, feed_rate=0.0, feed_number=FEED_NUMBER,
                      quench_damping=100.0, wall_cohesion=False)
 
 # what the fast protocol adds where grains cohere (Bo_g > 0): the quench at the latest
