@@ -52,7 +52,7 @@ def runner_for(jd, kind, n, d, bond, warm):
         sim = jd.prepare_configuration(scene, pos, angle, walls=walls, extent=max(top, width) + 2)
     else:
         sim = jd.prepare_deposition(jd.preset_scene("fast", aspect_ratio=d, n_grains=n,
-                                                    bond_number=bond))
+                                                    bond_number=bond, feed_rate=5000.0))
     runner = jd.Runner.from_simulation(sim, chunk_steps=warm)
     runner.advance(warm)
     return runner

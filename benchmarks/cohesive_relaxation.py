@@ -32,7 +32,8 @@ def run(seed: int, wall_cohesion: bool, quench_after: float = 0.05, limit: float
         local_damping=None, quench_damping=None):
     scene = preset_scene("fast", aspect_ratio=10.0, bond_number=1e4, n_grains=40,
                          quench_after=quench_after, max_relax_time=limit,
-                         wall_cohesion=wall_cohesion, seed=seed)
+                         wall_cohesion=wall_cohesion, seed=seed,
+                         feed_rate=5000.0)  # the preset's feed when this was measured
     if local_damping is not None:
         scene = scene.replace(quench_local_damping=local_damping)
     if quench_damping is not None:

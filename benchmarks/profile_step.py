@@ -51,7 +51,7 @@ def pile(n, d, bond):
 
 def feed(n, d, bond, steps):
     sim = jd.prepare_deposition(jd.preset_scene("fast", aspect_ratio=d, n_grains=n,
-                                                bond_number=bond))
+                                                bond_number=bond, feed_rate=5000.0))
     runner = jd.Runner.from_simulation(sim, chunk_steps=2000)
     runner.advance(steps)
     return runner

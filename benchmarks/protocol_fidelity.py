@@ -208,6 +208,10 @@ ROWS = {
                                           _fed(_paper_cons(dt_fraction=10.0, **LOCAL), 0.25)),
     "fast-cons-quarterfeed": ("fast-cons fed at a quarter of the rate the room check lets "
                               "through", _fed(_fast_cons(), 0.25)),
+    "fast-cons-quarterfeed-1s": ("fast-cons-quarterfeed relaxed within the paper's 1 s of the "
+                                 "last landing instead of 0.4 s (the fast preset's allowance "
+                                 "since it feeds at a feed number of 0.1)",
+                                 _fed(_fast_cons(max_relax_time=1.0), 0.25)),
     "fast-cons-eighthfeed": ("fast-cons fed at an eighth of the rate the room check lets "
                              "through", _fed(_fast_cons(), 0.125)),
     "fast-cons-v05": (f"fast-cons with every grain released at {RELEASE:g} m/s downwards",

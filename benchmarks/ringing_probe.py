@@ -103,7 +103,8 @@ def deposit(seed: int, after: float, law: str):
     scene = preset_scene("fast", aspect_ratio=10.0, bond_number=1e4, n_grains=40, seed=seed,
                          tangential_spring=law,
                          quench_damping=1.0, quench_local_damping=0.0, quench_after=0.0,
-                         max_relax_time=2.0)
+                         max_relax_time=2.0,
+                         feed_rate=5000.0)  # the preset's feed when this was measured
     sim = prepare_deposition(scene)
     runner = Runner.from_simulation(sim, chunk_steps=5000)
     dt = float(np.asarray(runner.params.dt)[0])
