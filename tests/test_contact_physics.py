@@ -305,6 +305,33 @@ def along(vectors, t):
 SETTLE, CHUNKS, REBUILD_CHUNK, CREEP = 0.1, 40, 250, 1e-8
 
 
+def _wide_vector_host() -> bool:
+    """An AMD host with AVX-512, where XLA's CPU code uses 512-bit vectors (the Intel
+    hosts these tests were written on get 256-bit code; ``--xla_cpu_max_isa=AVX2``
+    gives it here too)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return False
+    return "AuthenticAMD" in info and "avx512f" in info
+
+
+# The kicked stack on the incline is bistable: it either comes to rest or settles into a
+# steady walk down the slope (rocking on its two supports, powered by gravity), and the
+# round-off picks the branch. Measured on one AMD host (jaxlib 0.10.2, float64): with
+# 256-bit code (--xla_cpu_max_isa=AVX2) the conservative spring's stack rests (creep
+# 8.05e-8 w, as on the Intel hosts) and the sliding stack passes its bound; with 512-bit
+# code it walks (3.6e-2 w; 1.2e-2 and 5.0e-2 w with the rod shifted by 1e-9 w either way;
+# 1.3e-2 w with SSE4.2 code) and the sliding stack slides at 40 w/s^2 against the 103
+# allowed. So these two outcomes are properties of one realisation, not of the contact
+# law; until a scene that is not on that edge replaces them, they are expected to fail on
+# such hosts (not strict: another round-off may pick the other branch).
+ROUND_OFF_BRANCH = pytest.mark.xfail(
+    _wide_vector_host(), strict=False,
+    reason="bistable kicked stack: round-off of 512-bit code picks the walking branch")
+
+
 def sliding_acceleration(vel, dt, chunk):
     """Slope of the velocity over the forced chunks, after the first few (the
     elastic loading of the springs gives the rod a head start, not a different
@@ -350,7 +377,7 @@ def settled_with_heavy_damping(sim, duration, factor=10.0, chunk=REBUILD_CHUNK):
     return sim._replace(state=index(r.state, 0))
 
 
-@pytest.mark.parametrize("factor", [0.9, 1.1])
+@pytest.mark.parametrize("factor", [0.9, pytest.param(1.1, marks=ROUND_OFF_BRANCH)])
 def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     """The upper rod rests on the lower one, which a stopper wall holds: the
     rod-rod spring (carried across rebuilds by neighbour identity) holds it at
@@ -402,7 +429,8 @@ def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
     assert np.max(np.abs(pos_c - pos_c[0])) > 10 * CREEP
 
 
-@pytest.mark.parametrize("spring", ["conservative", "elongation"])
+@pytest.mark.parametrize("spring", [pytest.param("conservative", marks=ROUND_OFF_BRANCH),
+                                    "elongation"])
 def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest(spring):
     """A rod on a rod shifted 0.25 w, started with equal overlaps at supports 1.0 w and
     0.75 w from its centre (not in equilibrium, so it is kicked into rocking), on the
