@@ -10,6 +10,9 @@ compiles once per file.
 """
 
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -324,12 +327,24 @@ def _wide_vector_host() -> bool:
 # 8.05e-8 w, as on the Intel hosts) and the sliding stack passes its bound; with 512-bit
 # code it walks (3.6e-2 w; 1.2e-2 and 5.0e-2 w with the rod shifted by 1e-9 w either way;
 # 1.3e-2 w with SSE4.2 code) and the sliding stack slides at 40 w/s^2 against the 103
-# allowed. So these two outcomes are properties of one realisation, not of the contact
-# law; until a scene that is not on that edge replaces them, they are expected to fail on
-# such hosts (not strict: another round-off may pick the other branch).
-ROUND_OFF_BRANCH = pytest.mark.xfail(
-    _wide_vector_host(), strict=False,
-    reason="bistable kicked stack: round-off of 512-bit code picks the walking branch")
+# allowed. Until a scene off that edge replaces them, these two cases run on such hosts
+# in a process whose code is capped at AVX2, so every host checks the same realisation.
+CAPPED = "JAXDEM_TEST_CODE_CAPPED"
+
+
+def ran_on_256_bit_code(request) -> bool:
+    """On a wide-vector host, run this test again in a process capped at AVX2 code and
+    require it to pass there (True: done); elsewhere False (run it here)."""
+    if not _wide_vector_host() or os.environ.get(CAPPED):
+        return False
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX2").strip()
+    env = dict(os.environ, XLA_FLAGS=flags, **{CAPPED: "1"})
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p",
+                           "no:cacheprovider", request.node.nodeid],
+                          cwd=str(request.config.rootpath), env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    return True
 
 
 def sliding_acceleration(vel, dt, chunk):
@@ -377,8 +392,8 @@ def settled_with_heavy_damping(sim, duration, factor=10.0, chunk=REBUILD_CHUNK):
     return sim._replace(state=index(r.state, 0))
 
 
-@pytest.mark.parametrize("factor", [0.9, pytest.param(1.1, marks=ROUND_OFF_BRANCH)])
-def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
+@pytest.mark.parametrize("factor", [0.9, 1.1])
+def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor, request):
     """The upper rod rests on the lower one, which a stopper wall holds: the
     rod-rod spring (carried across rebuilds by neighbour identity) holds it at
     0.9 x the friction angle; above it, it slides at ``g (sin - mu cos)``.
@@ -386,6 +401,8 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     The resting stack is prepared at rest with ten times the damping (it starts out
     of equilibrium: see the kicked test below), then runs with the paper's damping.
     """
+    if factor > 1 and ran_on_256_bit_code(request):
+        return
     theta = factor * FRICTION_ANGLE
     sim, dt, t = incline_rod(theta, n_rods=2, stopper=True, shift=0.25)
     acc = G * (math.sin(theta) - BASE.mu * math.cos(theta))
@@ -429,9 +446,8 @@ def test_rod_on_rod_on_incline_comes_to_rest_from_unloaded_springs():
     assert np.max(np.abs(pos_c - pos_c[0])) > 10 * CREEP
 
 
-@pytest.mark.parametrize("spring", [pytest.param("conservative", marks=ROUND_OFF_BRANCH),
-                                    "elongation"])
-def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest(spring):
+@pytest.mark.parametrize("spring", ["conservative", "elongation"])
+def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest(spring, request):
     """A rod on a rod shifted 0.25 w, started with equal overlaps at supports 1.0 w and
     0.75 w from its centre (not in equilibrium, so it is kicked into rocking), on the
     incline at 0.9 x the friction angle, with forced rebuilds: with the conservative
@@ -441,6 +457,8 @@ def test_rod_on_rod_on_incline_kicked_into_rocking_comes_to_rest(spring):
     stretched, each cycle gives energy back (``test_conservation``'s press-and-slide
     loop), and the stack chatters down the slope (measured: 0.013 w over the run,
     against 8e-8 w; with that spring this test was a strict xfail)."""
+    if spring == "conservative" and ran_on_256_bit_code(request):
+        return
     sim, dt, t = incline_rod(0.9 * FRICTION_ANGLE, n_rods=2, stopper=True, shift=0.25,
                              spring=spring)
     pos, _ = run_with_rebuilds(sim, CHUNKS, REBUILD_CHUNK, settle=SETTLE)
