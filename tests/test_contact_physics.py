@@ -272,11 +272,14 @@ def run_with_rebuilds(sim, n_chunks, chunk, tamper=None, settle=0.0):
     return np.array(pos), np.array(vel)
 
 
-def incline_rod(theta, n_rods=1, stopper=False, shift=0.5, spring="conservative"):
+def incline_rod(theta, n_rods=1, stopper=False, shift=0.5, spring="conservative",
+                stopper_top=6.0):
     """Rods flat on a wall through the origin tilted by ``theta`` (rising to the right).
 
     ``n_rods = 2``: a second rod lies on the first, shifted ``shift`` w uphill; with
-    ``stopper`` a wall perpendicular to the incline holds the lower rod at its lower end.
+    ``stopper`` a wall perpendicular to the incline holds the lower rod at its lower end,
+    its core reaching ``stopper_top`` w above the incline's core (the rods' axes are 1 w
+    and 2 w above it: 6 w stops the upper rod too, 1.25 w only the lower one).
     ``spring``: the tangential spring's law (``Scene.tangential_spring``).
     """
     c, s = math.cos(theta), math.sin(theta)
@@ -290,7 +293,7 @@ def incline_rod(theta, n_rods=1, stopper=False, shift=0.5, spring="conservative"
     if stopper:
         # its core 1 w below the lower rod's lower vertex along the incline
         foot = pos[0] - (A + 1.0) * t
-        walls.append(Wall(tuple(foot - 0.5 * nrm), tuple(foot + 6 * nrm)))
+        walls.append(Wall(tuple(foot - 0.5 * nrm), tuple(foot + stopper_top * nrm)))
     dt = resting_dt(d1)
     sim = prepare_configuration(BASE.replace(tangential_spring=spring), pos, [theta] * n_rods,
                                 walls=walls, dt=dt, extent=120.0)
@@ -324,11 +327,11 @@ def _wide_vector_host() -> bool:
 # steady walk down the slope (rocking on its two supports, powered by gravity), and the
 # round-off picks the branch. Measured on one AMD host (jaxlib 0.10.2, float64): with
 # 256-bit code (--xla_cpu_max_isa=AVX2) the conservative spring's stack rests (creep
-# 8.05e-8 w, as on the Intel hosts) and the sliding stack passes its bound; with 512-bit
-# code it walks (3.6e-2 w; 1.2e-2 and 5.0e-2 w with the rod shifted by 1e-9 w either way;
-# 1.3e-2 w with SSE4.2 code) and the sliding stack slides at 40 w/s^2 against the 103
-# allowed. Until a scene off that edge replaces them, these two cases run on such hosts
-# in a process whose code is capped at AVX2, so every host checks the same realisation.
+# 8.05e-8 w, as on the Intel hosts); with 512-bit code it walks (3.6e-2 w; 1.2e-2 and
+# 5.0e-2 w with the rod shifted by 1e-9 w either way; 1.3e-2 w with SSE4.2 code). Until a
+# scene off that edge replaces it, that case runs on such hosts in a process whose code is
+# capped at AVX2, so every host checks the same realisation. (The sliding stack of the
+# test above needed the same until its stopper was found to stop the upper rod too.)
 CAPPED = "JAXDEM_TEST_CODE_CAPPED"
 
 
@@ -393,18 +396,21 @@ def settled_with_heavy_damping(sim, duration, factor=10.0, chunk=REBUILD_CHUNK):
 
 
 @pytest.mark.parametrize("factor", [0.9, 1.1])
-def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor, request):
+def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     """The upper rod rests on the lower one, which a stopper wall holds: the
     rod-rod spring (carried across rebuilds by neighbour identity) holds it at
     0.9 x the friction angle; above it, it slides at ``g (sin - mu cos)``.
 
     The resting stack is prepared at rest with ten times the damping (it starts out
     of equilibrium: see the kicked test below), then runs with the paper's damping.
+    The sliding stack's stopper holds only the lower rod: the upper one, 0.25 w uphill,
+    slides over the lower one's end within the run (with a stopper 6 w tall it struck it
+    and bounced back in the last chunks, which pulled the fitted acceleration down to
+    40 w/s^2 against the 103.6 of Coulomb's bound on one host).
     """
-    if factor > 1 and ran_on_256_bit_code(request):
-        return
     theta = factor * FRICTION_ANGLE
-    sim, dt, t = incline_rod(theta, n_rods=2, stopper=True, shift=0.25)
+    sim, dt, t = incline_rod(theta, n_rods=2, stopper=True, shift=0.25,
+                             stopper_top=6.0 if factor < 1 else 1.25)
     acc = G * (math.sin(theta) - BASE.mu * math.cos(theta))
     if factor < 1:
         sim = settled_with_heavy_damping(sim, SETTLE)
