@@ -24,12 +24,14 @@ sys.path.insert(0, HERE)
 SCENES = {
     # name: (kind, N, d, Bo_g, warm-up steps)
     "pile-120-coh": ("pile", 120, 2.0, 1e4, 200),
+    "pile-300-coh": ("pile", 300, 2.0, 1e4, 200),
     "pile-1000": ("pile", 1000, 2.0, 0.0, 200),
     "pile-1000-coh": ("pile", 1000, 2.0, 1e4, 200),
     "pile-1000-d10": ("pile", 1000, 10.0, 0.0, 200),
     "deposition-500": ("deposition", 500, 2.0, 0.0, 2000),
     "deposition-500-coh": ("deposition", 500, 2.0, 1e4, 2000),
     "deposition-120-coh": ("deposition", 120, 2.0, 1e4, 2000),
+    "deposition-300-coh-d10": ("deposition", 300, 10.0, 1e4, 20000),
 }
 
 

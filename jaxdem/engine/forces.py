@@ -288,15 +288,19 @@ def moments(c: ContactForces, position):
 
 
 def system_forces(model: Model, params: Params, grains: Grains, contacts: Contacts,
-                  entries: Entries = None) -> SystemForces:
+                  entries: Entries = None, spring=None) -> SystemForces:
     """Total force (gravity included) and torque on every slot; zero where inactive.
 
     ``entries`` are the list entries evaluated: the whole ``(N, K)`` list by
     default, or the occupied ones (:func:`jaxdem.engine.pairs.occupied`, the step's).
+    ``spring`` is their tangential springs (``entries``' shape + (4,)); None reads
+    them from ``contacts``.
     """
     e = whole_list(model, contacts) if entries is None else entries
-    c = _forces_against(model, params, grains, e.other, e.take(contacts.pair_spring),
-                        contacts.mirror, None if e.dense else e.row)
+    if spring is None:
+        spring = e.take(contacts.pair_spring)
+    c = _forces_against(model, params, grains, e.other, spring, contacts.mirror,
+                        None if e.dense else e.row)
     pos = grains.position
     fx_e, fy_e = jnp.sum(c.fx, axis=-1), jnp.sum(c.fy, axis=-1)  # on the row's grain
     lx, ly = c.px - pos[e.row, 0][..., None], c.py - pos[e.row, 1][..., None]

@@ -127,18 +127,36 @@ class Entries(NamedTuple):
     def dense(self) -> bool:
         return self.slot is None
 
+    @staticmethod
+    def _channels(values, fill, slot, reduce=None):
+        """Each channel of ``values`` (P, ...) at the list entries ``slot`` (N, K) names,
+        ``fill`` elsewhere, reduced over the entries by ``reduce`` (None: kept).
+
+        One gather per channel of a 1-D array: XLA's CPU gather of a ``(P, c)`` table
+        runs about three times slower than ``c`` gathers of ``(P,)`` columns, for the
+        same values in the same order (``benchmarks/README.md``)."""
+        rest = values.shape[1:]
+        flat = values.reshape(values.shape[:1] + (-1,))
+        pad = jnp.full((1,), fill, values.dtype)
+        out = []
+        for c in range(flat.shape[1]):
+            column = jnp.concatenate([flat[:, c], pad])[slot]
+            out.append(column if reduce is None else reduce(column, axis=1))
+        if not rest:
+            return out[0]
+        return jnp.stack(out, axis=-1).reshape(out[0].shape + rest)
+
     def _spread(self, values, fill, slot):
         """``values`` (P, ...) at the list entries ``slot`` (N, K) names, ``fill`` elsewhere."""
-        pad = jnp.full((1,) + values.shape[1:], fill, values.dtype)
-        return jnp.concatenate([values, pad])[slot]
+        return self._channels(values, fill, slot)
 
     def sums(self, own, mirrored):
         """Per-grain sums ``(N, c)`` of entry quantities ``(batch, c)``: ``own`` over the
         entries of each grain's row, ``mirrored`` over the entries naming it."""
         if self.dense:
             return jnp.sum(own, axis=1), gather_mirrored(self.mirror, mirrored)
-        return (jnp.sum(self._spread(own, 0, self.slot), axis=1),
-                jnp.sum(self._spread(mirrored, 0, self.mirror_slot), axis=1))
+        return (self._channels(own, 0, self.slot, jnp.sum),
+                self._channels(mirrored, 0, self.mirror_slot, jnp.sum))
 
     def row_max(self, values, initial):
         """Largest of ``values`` (batch) over the entries of each grain's row, (N,)."""

@@ -29,7 +29,7 @@ from ..engine.host_arrays import host_stack
 from ..protocol.model import Simulation
 from ..engine.neighbors import build
 from ..engine.state import Model, Params, SimState
-from ..engine.step import make_batched_step
+from ..engine.step import make_batched_loop
 
 MAX_CAPACITY = 512
 
@@ -71,10 +71,11 @@ def chunk_fn(model: Model):
     The step count is an argument (an int32 scalar), not a constant of the program,
     so chunks of every length run one compiled program per model and shapes."""
     if model not in _CHUNKS:
-        step = make_batched_step(model)
+        begin, step, end = make_batched_loop(model)
 
         def chunk(params, state, n_steps):
-            return jax.lax.fori_loop(0, n_steps, lambda _, s: step(params, s), state)
+            carry = jax.lax.fori_loop(0, n_steps, lambda _, c: step(params, c), begin(state))
+            return end(carry)
 
         _CHUNKS[model] = jax.jit(chunk)
     return _CHUNKS[model]
