@@ -14,8 +14,9 @@ quantities go back to the grains through the ``(N, K)`` layout (:meth:`Entries.s
 an entry's share is summed over its row for the row's grain and gathered
 through the mirror table for the partner, in a fixed order whatever ``P`` is.
 The ``(N, K)`` storage (springs, cohesive energies and loads) stays the
-contact history; the step reads its entries (:meth:`Entries.take`) and writes
-them back (:meth:`Entries.put`).
+contact history between runs of steps; a run takes its entries (:meth:`Entries.take`)
+once per rebuild and writes them back (:meth:`Entries.put`) before the next rebuild
+and at its end (:class:`jaxdem.engine.step.History`).
 """
 
 from __future__ import annotations
