@@ -134,7 +134,7 @@ class Entries(NamedTuple):
         ``fill`` elsewhere, reduced over the entries by ``reduce`` (None: kept).
 
         One gather per channel of a 1-D array: XLA's CPU gather of a ``(P, c)`` table
-        runs about three times slower than ``c`` gathers of ``(P,)`` columns, for the
+        runs three to four times slower than ``c`` gathers of ``(P,)`` columns, for the
         same values in the same order (``benchmarks/README.md``)."""
         rest = values.shape[1:]
         flat = values.reshape(values.shape[:1] + (-1,))
