@@ -404,9 +404,10 @@ def test_rod_on_rod_on_incline_pair_spring_survives_rebuilds(factor):
     The resting stack is prepared at rest with ten times the damping (it starts out
     of equilibrium: see the kicked test below), then runs with the paper's damping.
     The sliding stack's stopper holds only the lower rod: the upper one, 0.25 w uphill,
-    slides over the lower one's end within the run (with a stopper 6 w tall it struck it
-    and bounced back in the last chunks, which pulled the fitted acceleration down to
-    40 w/s^2 against the 103.6 of Coulomb's bound on one host).
+    slides down towards the lower one's end within the run. With the resting case's
+    stopper, 6 w tall, it struck that stopper and bounced back in the last chunks, which
+    pulled the fitted acceleration down to 40 w/s^2 against the 103.6 of Coulomb's bound
+    on one host.
     """
     theta = factor * FRICTION_ANGLE
     sim, dt, t = incline_rod(theta, n_rods=2, stopper=True, shift=0.25,
