@@ -171,3 +171,31 @@ def test_checkpoint_without_the_pair_list_resumes(tmp_path):
     same = checkpoint.restore(checkpoint.load(path, LANDING), chunk_steps=LANDING.chunk_steps)
     same.advance(2 * LANDING.chunk_steps)
     _grains_equal(index(resumed.state, 0), index(same.state, 0))
+
+
+def test_a_chunk_keeps_the_history_flat_and_gives_the_single_steps_numbers():
+    """A chunk takes the step's entries and contact history into the flat layout once
+    per rebuild and puts them back before each rebuild and at its end
+    (``step.make_batched_loop``); one batched step at a time takes and puts them every
+    step. Over a cohesive deposition with rebuilds and touching grains inside the chunk,
+    the two give the same state, bit for bit (a history lost or left stale at a rebuild
+    would change the springs and the cohesive energies, and the trajectory)."""
+    from trajectory_scenes import simulation
+
+    from jaxdem.engine.step import make_batched_step
+    from jaxdem.run.runner import chunk_fn, steps_arg
+
+    r = Runner.from_simulation(simulation("deposition"), chunk_steps=500)
+    r.advance(3250)  # grains on the floor and on each other, springs loaded (measured)
+    start, n_steps = r.state, 750  # 9 rebuilds in them (measured)
+    chunked = chunk_fn(r.model)(r.params, start, steps_arg(start, n_steps))
+    step = jax.jit(make_batched_step(r.model))
+    single = start
+    for _ in range(n_steps):
+        single = step(r.params, single)
+    rebuilds = int(np.asarray(chunked.contacts.rebuilds)[0] - np.asarray(start.contacts.rebuilds)[0])
+    assert rebuilds >= 2, rebuilds
+    assert np.any(np.asarray(chunked.contacts.pair_spring) != 0)
+    assert np.any(np.isfinite(np.asarray(chunked.contacts.pair_energy)))
+    for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(single)):
+        assert np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
