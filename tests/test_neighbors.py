@@ -237,30 +237,43 @@ def test_cell_overflow_is_detected_and_reallocated():
 
 
 def test_springs_follow_the_neighbour_across_a_rebuild():
-    """A rebuild reorders the list; each spring must stay with its (i, j) pair."""
+    """A rebuild reorders the list; each spring, cohesive load and energy (NaN: unknown)
+    must stay with its (i, j) pair."""
     sim = make(capacity=64)
     model, params, state = sim
     rng = np.random.default_rng(3)
     c = state.contacts
-    springs = rng.normal(size=c.pair_spring.shape) * np.asarray(c.neighbors < model.n_slots + model.n_walls)[..., None]
-    c = c.replace(pair_spring=jnp.asarray(springs))
+    listed = np.asarray(c.neighbors < model.n_slots + model.n_walls)
+    springs = rng.normal(size=c.pair_spring.shape) * listed[..., None]
+    loads = rng.normal(size=c.pair_load.shape) * listed[..., None]
+    # cohesive energies: known (negative) or NaN (a pair new to the list)
+    energies = np.where(rng.random(c.pair_energy.shape) < 0.3, np.nan,
+                        -rng.random(c.pair_energy.shape))
+    energies = np.where(listed, energies, np.nan)
+    c = c.replace(pair_spring=jnp.asarray(springs), pair_load=jnp.asarray(loads),
+                  pair_energy=jnp.asarray(energies))
     # reverse the order of each row's live entries, then rebuild
     nbr = np.asarray(c.neighbors)
-    rev_n, rev_s = nbr.copy(), springs.copy()
+    rev_n, rev_s, rev_l, rev_e = nbr.copy(), springs.copy(), loads.copy(), energies.copy()
     empty = model.n_slots + model.n_walls
     for i in range(nbr.shape[0]):
         live = np.flatnonzero(nbr[i] < empty)
         rev_n[i, live], rev_s[i, live] = nbr[i, live[::-1]], springs[i, live[::-1]]
-    shuffled = c.replace(neighbors=jnp.asarray(rev_n), pair_spring=jnp.asarray(rev_s))
+        rev_l[i, live], rev_e[i, live] = loads[i, live[::-1]], energies[i, live[::-1]]
+    shuffled = c.replace(neighbors=jnp.asarray(rev_n), pair_spring=jnp.asarray(rev_s),
+                         pair_load=jnp.asarray(rev_l), pair_energy=jnp.asarray(rev_e))
     from jaxdem.engine.neighbors import build
     fresh = jax.jit(build, static_argnums=0)(model, params, state.grains, shuffled)
 
     def by_pair(contacts):
         n_, s_ = np.asarray(contacts.neighbors), np.asarray(contacts.pair_spring)
-        return {(i, int(j)): tuple(s_[i, k]) for i in range(n_.shape[0])
-                for k, j in enumerate(n_[i]) if j < empty}
+        l_, e_ = np.asarray(contacts.pair_load), np.asarray(contacts.pair_energy)
+        # NaN as a string, so that an unknown energy compares equal to an unknown one
+        return {(i, int(j)): (tuple(s_[i, k]), tuple(l_[i, k]), repr(float(e_[i, k])))
+                for i in range(n_.shape[0]) for k, j in enumerate(n_[i]) if j < empty}
 
     assert by_pair(fresh) == by_pair(c)
+    assert np.isnan(np.asarray(fresh.pair_energy)).any()  # unknown energies stayed unknown
     assert not np.array_equal(np.asarray(fresh.neighbors), rev_n)  # the order did change
 
 
@@ -319,3 +332,14 @@ def test_needs_rebuild_when_an_end_moves_half_the_skin():
         ends_move = 2 * a * math.sin(dth / 2)
         assert (ends_move > SKIN / 2) == expected
         assert bool(needs_rebuild(moved, c, SKIN)) == expected
+
+
+def test_stable_order_is_a_stable_argsort():
+    """The list build's sorts (cell table, mirror table) give ``argsort(stable=True)``'s
+    permutation: for small keys by one sort of ``key * size + index``, for keys too large
+    for int32 by the wider or the two-array form."""
+    rng = np.random.default_rng(5)
+    for size, bound in ((7000, 1000), (1, 0), (50, 3), (3000, 2 ** 20)):
+        keys = jnp.asarray(rng.integers(0, bound + 1, size), jnp.int32)
+        got = jax.jit(neighbors.stable_order, static_argnums=1)(keys, bound)
+        np.testing.assert_array_equal(np.asarray(got), np.argsort(np.asarray(keys), kind="stable"))

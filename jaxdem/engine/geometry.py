@@ -121,8 +121,12 @@ def segment_distance(bi: Body, bj: Body):
     ri, rj = bi.r[..., None], bj.r[..., None]
     dist = ri + rj - g.overlap
     # closest pair of points of two disjoint segments always involves a vertex; dead
-    # slots still give a valid (larger or equal) vertex-segment distance, so take all four
-    return jnp.where(segments_cross(bi, bj), 0.0, jnp.min(dist, axis=-1))
+    # slots still give a valid (larger or equal) vertex-segment distance, so take all four.
+    # Crossing cores are at distance 0, set slot by slot before the reduction: as a
+    # select after it, XLA recomputed the crossing test in every fusion that reads the
+    # distance (three in a list build). The same numbers either way.
+    cross = segments_cross(bi, bj)[..., None]
+    return jnp.min(jnp.where(cross, 0.0, dist), axis=-1)
 
 
 CROSS_TOLERANCE = 1e-3  # [w] endpoints this close to the other line do not count as crossing

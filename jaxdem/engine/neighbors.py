@@ -20,6 +20,7 @@ across a rebuild by matching neighbour indices, never list slots.
 from __future__ import annotations
 
 import numpy as np
+import jax
 import jax.numpy as jnp
 
 from . import pairs
@@ -88,10 +89,27 @@ def needs_rebuild(grains: Grains, contacts: Contacts, skin) -> jnp.ndarray:
     return jnp.any(moved & grains.active)
 
 
+def stable_order(keys, bound: int):
+    """``jnp.argsort(keys, stable=True)`` for integer ``keys`` in ``[0, bound]`` (1-D).
+
+    Sorted as one array of unique keys ``key * size + index`` where they fit the
+    integer width: XLA's CPU sort of a single array runs about 7x faster than its sort
+    of keys and indices together (7,000 entries: 0.24 against 1.7 ms). The same
+    permutation either way.
+    """
+    size = keys.shape[0]
+    index = jnp.arange(size, dtype=jnp.int32)
+    if (bound + 1) * size < 2 ** 31:
+        return jnp.sort(keys.astype(jnp.int32) * size + index) % size
+    if jax.config.jax_enable_x64:
+        return (jnp.sort(keys.astype(jnp.int64) * size + index) % size).astype(jnp.int32)
+    return jnp.argsort(keys, stable=True).astype(jnp.int32)
+
+
 def _cell_table(model: Model, cell_id, n_cells):
     """(n_cells + 1, C) table of grain slots per cell, padded with N; and max occupancy."""
     n, cap = model.n_slots, model.cell_capacity
-    order = jnp.argsort(cell_id)
+    order = stable_order(cell_id, n_cells)
     sorted_ids = cell_id[order]
     first = jnp.searchsorted(sorted_ids, jnp.arange(n_cells + 1), side="left")
     rank = jnp.arange(n) - first[sorted_ids]
@@ -115,7 +133,7 @@ def mirror_table(model: Model, neighbors):
     n, k = model.n_slots, model.capacity
     target = neighbors.reshape(-1)
     target = jnp.where(target < n, target, n)  # walls and empty entries: no partner
-    order = jnp.argsort(target, stable=True)
+    order = stable_order(target, n)
     sorted_target = target[order]
     first = jnp.searchsorted(sorted_target, jnp.arange(n + 1), side="left")
     rank = jnp.arange(n * k) - first[sorted_target]
@@ -165,17 +183,17 @@ def build(model: Model, params: Params, grains: Grains, old: Contacts) -> Contac
     neighbors = jnp.full((n, k + 1), empty, jnp.int32)
     neighbors = neighbors.at[rows, column].set(candidates.astype(jnp.int32), mode="drop")[:, :k]
 
-    # history follows the neighbour, not the list slot
+    # history follows the neighbour, not the list slot: each new entry takes the old
+    # entry of its row that lists the same partner (rows list a partner at most once)
     same = (old.neighbors[:, None, :] == neighbors[:, :, None]) & (neighbors[:, :, None] < empty)
-    weight = same.astype(old.pair_spring.dtype)
-    pair_spring = jnp.einsum("ikl,ils->iks", weight, old.pair_spring)
-    pair_load = jnp.einsum("ikl,ils->iks", weight, old.pair_load)
     known = jnp.any(same, axis=2)
-    old_energy = jnp.where(jnp.isnan(old.pair_energy), 0.0, old.pair_energy)
-    pair_energy = jnp.einsum("ikl,il->ik", weight, old_energy)
-    was_nan = jnp.einsum("ikl,il->ik", weight, jnp.isnan(old.pair_energy).astype(weight.dtype)) > 0
-    pair_energy = jnp.where(known & ~was_nan, pair_energy, jnp.nan)
-
+    source = jnp.argmax(same, axis=2)[..., None]  # (N, K, 1): the old entry's column
+    pair_spring = jnp.where(known[..., None],
+                            jnp.take_along_axis(old.pair_spring, source, axis=1), 0.0)
+    pair_load = jnp.where(known[..., None], jnp.take_along_axis(old.pair_load, source, axis=1),
+                          0.0)
+    pair_energy = jnp.where(known, jnp.take_along_axis(old.pair_energy, source[..., 0], axis=1),
+                            jnp.nan)
     mirror, max_mirrored = mirror_table(model, neighbors)
     max_count = jnp.maximum(jnp.max(count), max_mirrored)
     total = jnp.sum(count)  # occupied entries a list without row limit would hold
