@@ -151,14 +151,16 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     ``vi``/``vj`` are ``(vx, vy, omega)`` tuples of the two bodies; ``m_eff`` the
     reduced mass and ``cohesion_force`` the pair's ``F_c`` (batch shaped).
     """
-    # the weights and the inherited springs are each read by several later stages:
-    # stored once (engine.fusion)
+    # each intermediate read by several later stages is stored once (engine.fusion):
+    # the slot geometry, the weights, the slot velocities, the springs and the laws
     g = slot_geometry(bi, bj)
+    g = g._replace(**dict(zip(g._fields, stored(*g))))
     live = g.live & valid[..., None]
     reach = params.cohesion_range if model.cohesion else 0.0
     weights = stored(pair_weights(g, reach, bi.r + bj.r))
 
     lix, liy, ljx, ljy, v_n, v_t = slot_velocities(g, bi, bj, vi, vj)
+    v_n, v_t = stored(v_n, v_t)
     m = m_eff[..., None]
     gamma_n = params.gamma_n if model.damping else 0.0
     overlap = jnp.where(live, g.overlap, -jnp.inf)
@@ -167,15 +169,17 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
     if model.friction:
         gamma_t = params.gamma_t if model.damping else 0.0
         spring = stored(_inherit_springs(spring, touching, g, bi.r + bj.r))
-        f_t, spring = tangential_force(spring, v_t, overlap, f_n, m, params.k_t, gamma_t,
-                                       params.mu, params.dt, model.tangential_spring)
+        f_t, spring = stored(*tangential_force(spring, v_t, overlap, f_n, m, params.k_t,
+                                               gamma_t, params.mu, params.dt,
+                                               model.tangential_spring))
     else:
         f_t = jnp.zeros_like(f_n)
     f_n = f_n * weights
     f_t = f_t * weights
     terms = None
     if model.cohesion:
-        pull, energy = _cohesion(model, params, g, valid, live, weights, bi, bj, cohesion_force)
+        pull, energy = stored(*_cohesion(model, params, g, valid, live, weights, bi, bj,
+                                         cohesion_force))
         f_n = f_n - pull
         touching = touching | (pull > 0)
         top = jnp.argmax(pull, axis=-1)[..., None]
@@ -185,13 +189,14 @@ def _slot_forces(model: Model, params: Params, bi: Body, bj: Body, vi, vj, m_eff
                           -jnp.sum(ljx * cy - ljy * cx, -1)], -1)
         terms = CohesionTerms(energy, cohesion_force, load, pick(g.nx), pick(g.ny), pick(g.px),
                               pick(g.py))
-    fx = f_n * g.nx - f_t * g.ny
-    fy = f_n * g.ny + f_t * g.nx
     # what the slot pushes with at rest (the relaxation's force test, SystemForces.static_force)
     s_n, s_t = resting_force(overlap, spring, params.k_n, params.k_t,
                              params.mu if model.friction else 0.0, model.tangential_spring)
     s_n = s_n * weights - (pull if model.cohesion else 0.0)
     s_t = s_t * weights
+    f_n, f_t, s_n, s_t = stored(f_n, f_t, s_n, s_t)
+    fx = f_n * g.nx - f_t * g.ny
+    fy = f_n * g.ny + f_t * g.nx
     crossing = segments_cross(bi, bj) & valid
     return ContactForces(fx, fy, g.px, g.py, touching, overlap, spring, crossing, partner,
                          mirror, terms, s_n * g.nx - s_t * g.ny, s_n * g.ny + s_t * g.nx)

@@ -9,12 +9,16 @@ stop that on the CPU (it is expanded before fusion); an in-place update of one
 element does: its operand must exist as a buffer, so the value is computed once,
 stored, and read by its consumers. The value is the identity, in gradients too.
 
-Where a store goes decides where the compiler's fusions begin and end, and with them
-the round-off of the code it generates. Storing every shared intermediate made the step
-1.3-1.65x faster but its round-off then depended on how the program was compiled (a
-sweep sharded over two devices no longer gave the unsharded numbers bit for bit), so
-the contact pass stores only the intermediates whose stores keep every reference
-scene and the sharded sweep bit for bit (``benchmarks/README.md``, sixth pass).
+Where a store goes decides where the compiler's fusions begin and end, and XLA's CPU
+code contracts a multiply and an add into one fused multiply-add where a fusion holds
+both: the stores change results at round-off (``tests/test_trajectories.py`` bounds
+it), the same program always gives the same numbers. The contact pass stores each
+intermediate that several later stages read: the slot geometry, the weights, the slot
+velocities, the tangential force with its new spring, the cohesive pull and energy, and
+the final normal, tangential and at-rest forces (1.26-1.65x per step,
+``benchmarks/README.md``, sixth and seventh passes). A sweep sharded over devices
+compiles each device's program as the unsharded batch of its rows
+(:func:`jaxdem.run.sharding.over_batch`), so sharding does not move the round-off.
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ from ..protocol.model import Simulation
 from ..engine.neighbors import build
 from ..engine.state import Model, Params, SimState
 from ..engine.step import make_batched_loop
+from .sharding import batch_mesh, over_batch
 
 MAX_CAPACITY = 512
 
@@ -65,20 +66,22 @@ _CHUNKS: dict = {}
 _COMPILED: dict = {}
 
 
-def chunk_fn(model: Model):
+def chunk_fn(model: Model, mesh=None):
     """Jitted ``(params, state, n_steps) -> state`` advancing ``n_steps`` batched steps.
 
     The step count is an argument (an int32 scalar), not a constant of the program,
-    so chunks of every length run one compiled program per model and shapes."""
-    if model not in _CHUNKS:
+    so chunks of every length run one compiled program per model and shapes. With
+    ``mesh`` (the batch split over its devices: :func:`~jaxdem.run.sharding.batch_mesh`)
+    the chunk runs device by device (:func:`~jaxdem.run.sharding.over_batch`)."""
+    if (model, mesh) not in _CHUNKS:
         begin, step, end = make_batched_loop(model)
 
         def chunk(params, state, n_steps):
             carry = jax.lax.fori_loop(0, n_steps, lambda _, c: step(params, c), begin(state))
             return end(carry)
 
-        _CHUNKS[model] = jax.jit(chunk)
-    return _CHUNKS[model]
+        _CHUNKS[model, mesh] = jax.jit(over_batch(chunk, mesh, batched=2, replicated=1))
+    return _CHUNKS[model, mesh]
 
 
 def _replicated_like(x):
@@ -130,7 +133,8 @@ def rebuild_lists(model: Model, params: Params, state: SimState) -> SimState:
         fresh = build(model, p, s.grains, old)
         return s.replace(contacts=fresh)
 
-    return jax.jit(jax.vmap(one))(params, state)
+    mesh = batch_mesh(jax.tree_util.tree_leaves(state)[0])
+    return jax.jit(over_batch(jax.vmap(one), mesh, batched=2))(params, state)
 
 
 @dataclasses.dataclass
@@ -180,7 +184,8 @@ class Runner:
                tuple((x.shape, str(x.dtype)) for x in leaves), placement)
         if key not in _COMPILED:
             t0 = time.perf_counter()
-            _COMPILED[key] = chunk_fn(model).lower(self.params, state, steps_spec(state)).compile()
+            _COMPILED[key] = chunk_fn(model, batch_mesh(leaves[0])).lower(
+                self.params, state, steps_spec(state)).compile()
             self.compile_seconds += time.perf_counter() - t0
         return _COMPILED[key]
 

@@ -3,11 +3,13 @@
 A sweep's batch (leading axis ``B`` of every ``params`` and ``state`` leaf) is
 laid out on a one-dimensional :class:`jax.sharding.Mesh` over ``jax.devices()``
 with the axis name ``"batch"``; every leaf gets ``NamedSharding(mesh,
-P("batch"))``, so each device integrates ``B / n_devices`` scenes and the only
-traffic between devices is the batch-reduced predicates of
-:mod:`jaxdem.engine.step` (insert, rebuild) and the end-of-chunk flags. ``B`` is padded
-to a multiple of the device count with copies of a point; the copies are
-dropped from the results.
+P("batch"))``, so each device integrates ``B / n_devices`` scenes. The scenes of a
+batch are independent, so a chunk runs device by device (:func:`over_batch`,
+``jax.shard_map``): each device runs the program the unsharded batch of its own rows
+compiles, reduces the batch predicates of :mod:`jaxdem.engine.step` (insert, rebuild)
+over its own rows, and gives those rows' numbers bit for bit; the only traffic between
+devices is the end-of-chunk flags. ``B`` is padded to a multiple of the device count
+with copies of a point; the copies are dropped from the results.
 
 Across hosts the same code runs under :func:`jax.distributed.initialize`:
 ``jax.devices()`` then lists every host's devices, every process builds the
@@ -51,6 +53,37 @@ def batch_sharding(devices=None) -> Optional[NamedSharding]:
         return None
     mesh = Mesh(np.array(devices), (BATCH_AXIS,))
     return NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+
+
+def batch_mesh(x) -> Optional[Mesh]:
+    """The mesh a batch leaf ``x`` (any array) has its batch axis split over, or None
+    (one device, or not split)."""
+    sharding = getattr(x, "sharding", None)
+    if (isinstance(sharding, NamedSharding) and sharding.mesh.size > 1
+            and BATCH_AXIS in sharding.mesh.axis_names):
+        return sharding.mesh
+    return None
+
+
+def over_batch(fn, mesh: Optional[Mesh], batched: int, replicated: int = 0):
+    """``fn(*batched_args, *replicated_args)`` run device by device over ``mesh``'s batch
+    axis (``fn`` itself for ``mesh`` None).
+
+    The first ``batched`` arguments are pytrees whose every leaf has the leading batch
+    axis, the last ``replicated`` ones are the same on every device (a step count); ``fn``
+    returns batch-leading leaves. Each device traces ``fn`` at its own rows' shapes, so it
+    compiles the program the unsharded batch of those rows compiles and gives its
+    numbers bit for bit. Under automatic partitioning the partitioned program was fused
+    differently, and XLA's CPU code contracts multiplies and adds into fused
+    multiply-adds within a fusion, so its round-off was not the unsharded one's
+    (``benchmarks/README.md``, seventh pass).
+    """
+    if mesh is None:
+        return fn
+    specs = (PartitionSpec(BATCH_AXIS),) * batched + (PartitionSpec(),) * replicated
+    # the batch's rows never meet: no collective to check the varying axes for
+    return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(BATCH_AXIS),
+                         check_vma=False)
 
 
 def n_devices(sharding: Optional[NamedSharding]) -> int:
@@ -339,7 +372,9 @@ def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
     full = padded_size(len(largest), devices)
     group_model = model if batching == "grid" else grid_model([scenes[i] for i in largest])
     sim = placed_batch(scenes, largest, full, group_model, sharding)
-    compiled = chunk_fn(group_model).lower(sim.params, sim.state, steps_spec(sim.state)).compile()
+    mesh = batch_mesh(jax.tree_util.tree_leaves(sim.state)[0])
+    compiled = chunk_fn(group_model, mesh).lower(sim.params, sim.state,
+                                                 steps_spec(sim.state)).compile()
     total = compiled_bytes(compiled)
     per_device = full // devices
     per_point = (total / per_device) if total else 3.0 * tree_bytes((sim.params, sim.state)) / full
