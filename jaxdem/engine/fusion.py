@@ -15,8 +15,8 @@ both: the stores change results at round-off (``tests/test_trajectories.py`` bou
 it), the same program always gives the same numbers. The contact pass stores each
 intermediate that several later stages read: the slot geometry, the weights, the slot
 velocities, the tangential force with its new spring, the cohesive pull and energy, and
-the final normal, tangential and at-rest forces (1.26-1.65x per step,
-``benchmarks/README.md``, sixth and seventh passes). A sweep sharded over devices
+the final normal, tangential and at-rest forces (1.26-1.65x per step against storing
+none, ``benchmarks/README.md``, sixth and seventh passes). A sweep sharded over devices
 compiles each device's program as the unsharded batch of its rows
 (:func:`jaxdem.run.sharding.over_batch`), so sharding does not move the round-off.
 """

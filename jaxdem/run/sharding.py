@@ -60,7 +60,7 @@ def batch_mesh(x) -> Optional[Mesh]:
     (one device, or not split)."""
     sharding = getattr(x, "sharding", None)
     if (isinstance(sharding, NamedSharding) and sharding.mesh.size > 1
-            and BATCH_AXIS in sharding.mesh.axis_names):
+            and tuple(sharding.spec)[:1] == (BATCH_AXIS,)):
         return sharding.mesh
     return None
 
