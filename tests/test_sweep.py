@@ -224,6 +224,37 @@ def test_sharded_sweep_matches_and_splits_the_batch(tiny, straight, tmp_path):
                             for k, v in found.items()}, data, i, 0, f"sharded point {i}")
 
 
+COLLECTIVES = ("all-reduce", "all-gather", "all-to-all", "collective-permute", "reduce-scatter")
+
+
+def test_sharded_chunk_runs_device_by_device(tiny):
+    """On two host devices the chunk program of a sharded batch holds no collective:
+    each device runs its own rows' program (sharding.over_batch). The same chunk left to
+    the automatic partitioner reduces the batch predicates across devices (an
+    all-reduce), which shows the check finds collectives where they are."""
+    code = textwrap.dedent(f"""
+        import json, jax
+        from jaxdem.run import sharding as sh
+        from jaxdem.run.runner import chunk_fn, steps_spec
+        from jaxdem.run.sweep import parse_sweep
+        scenes = parse_sweep({tiny.text!r}).scenes
+        model = sh.grid_model(scenes)
+        sim = sh.placed_batch(scenes, [0, 1], 2, model, sh.batch_sharding())
+        mesh = sh.batch_mesh(jax.tree_util.tree_leaves(sim.state)[0])
+        text = lambda fn: fn.lower(sim.params, sim.state, steps_spec(sim.state)).compile().as_text()
+        print(json.dumps(dict(mesh=mesh is not None, by_device=text(chunk_fn(model, mesh)),
+                              partitioned=text(chunk_fn(model)))))
+    """)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=900,
+        env=_subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["mesh"]
+    assert [c for c in COLLECTIVES if c in info["by_device"]] == []
+    assert "all-reduce" in info["partitioned"]
+
+
 def test_killed_sweep_resumes_to_the_same_result(tiny, straight, tmp_path):
     """SIGKILL in the second batch (checkpoint every chunk), then --resume."""
     result, trace, data = straight
