@@ -254,8 +254,15 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true",
                     help="N = 200, d = 2, 300 steps: checks that the script works")
+    ap.add_argument("--jaxdem-cores", type=int, default=0,
+                    help="run jaxdem on this many cores only (0: all); LAMMPS keeps all")
     ap.add_argument("--out", default=RESULTS)
     args = ap.parse_args(argv)
+    every_core = os.sched_getaffinity(0)
+    if args.jaxdem_cores:
+        # before JAX starts its backend: XLA sizes its thread pool from the affinity, and
+        # its threads inherit this one's; LAMMPS's processes get every core back below
+        os.sched_setaffinity(0, sorted(every_core)[:args.jaxdem_cores])
     if args.quick:
         args.n, args.d, args.steps, args.lammps_settle = [200], [2.0], 300, "own"
 
@@ -276,9 +283,12 @@ def main(argv=None):
     for n in args.n:
         for d in args.d:
             print(f"N={n} d={d:g}: jaxdem", file=sys.stderr)
+            if args.jaxdem_cores:
+                os.sched_setaffinity(0, sorted(every_core)[:args.jaxdem_cores])
             jx = run_jaxdem(n, d, args.steps, args.overlap, args.zeta, args.settle_falls,
                             args.seed)
             print(f"N={n} d={d:g}: LAMMPS", file=sys.stderr)
+            os.sched_setaffinity(0, every_core)  # this thread's mask is what mpirun inherits
             with tempfile.TemporaryDirectory() as work:
                 lm = run_lammps_case(tools, n, d, args.steps, jx, args.lammps_settle == "own",
                                      ranks_list, work)
@@ -306,7 +316,8 @@ def main(argv=None):
          "Timings mean something only on a quiet machine (see the load average below)."),
         "",
         f"{os.cpu_count()} CPU cores, load average {load:.1f} at the start; jaxdem "
-        f"on XLA's CPU threads, LAMMPS {', '.join(str(r) for r in ranks_list)} MPI rank(s), "
+        f"on XLA's CPU threads"
+        f"{f' pinned to {args.jaxdem_cores} core(s)' if args.jaxdem_cores else ''}, LAMMPS {', '.join(str(r) for r in ranks_list)} MPI rank(s), "
         f"one thread each; {args.steps} timed steps per phase; resting overlap "
         f"{args.overlap:g} w, damping ratio {args.zeta:g}; jax {jax.__version__}.",
         "",
