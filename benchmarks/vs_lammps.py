@@ -259,10 +259,6 @@ def main(argv=None):
     ap.add_argument("--out", default=RESULTS)
     args = ap.parse_args(argv)
     every_core = os.sched_getaffinity(0)
-    if args.jaxdem_cores:
-        # before JAX starts its backend: XLA sizes its thread pool from the affinity, and
-        # its threads inherit this one's; LAMMPS's processes get every core back below
-        os.sched_setaffinity(0, sorted(every_core)[:args.jaxdem_cores])
     if args.quick:
         args.n, args.d, args.steps, args.lammps_settle = [200], [2.0], 300, "own"
 
@@ -284,6 +280,8 @@ def main(argv=None):
         for d in args.d:
             print(f"N={n} d={d:g}: jaxdem", file=sys.stderr)
             if args.jaxdem_cores:
+                # set before JAX starts its backend (in the first run_jaxdem): XLA sizes its
+                # thread pool from this affinity and its threads inherit it
                 os.sched_setaffinity(0, sorted(every_core)[:args.jaxdem_cores])
             jx = run_jaxdem(n, d, args.steps, args.overlap, args.zeta, args.settle_falls,
                             args.seed)
@@ -308,6 +306,7 @@ def main(argv=None):
                 f"{mean_l:.3f} w ({how})")
             if "ke_own" in lm:
                 sanity[-1] += f", LAMMPS kinetic energy {lm['ke_own']:.2g} m g w per rod"
+    pinned = f" pinned to {args.jaxdem_cores} core(s)" if args.jaxdem_cores else ""
     lines = [
         "# jaxdem against LAMMPS (rods as rigid chains of disks)",
         "",
@@ -316,8 +315,8 @@ def main(argv=None):
          "Timings mean something only on a quiet machine (see the load average below)."),
         "",
         f"{os.cpu_count()} CPU cores, load average {load:.1f} at the start; jaxdem "
-        f"on XLA's CPU threads"
-        f"{f' pinned to {args.jaxdem_cores} core(s)' if args.jaxdem_cores else ''}, LAMMPS {', '.join(str(r) for r in ranks_list)} MPI rank(s), "
+        f"on XLA's CPU threads{pinned}, LAMMPS {', '.join(str(r) for r in ranks_list)} "
+        f"MPI rank(s), "
         f"one thread each; {args.steps} timed steps per phase; resting overlap "
         f"{args.overlap:g} w, damping ratio {args.zeta:g}; jax {jax.__version__}.",
         "",

@@ -240,7 +240,7 @@ def test_sharded_chunk_runs_device_by_device(tiny):
         scenes = parse_sweep({tiny.text!r}).scenes
         model = sh.grid_model(scenes)
         sim = sh.placed_batch(scenes, [0, 1], 2, model, sh.batch_sharding())
-        mesh = sh.batch_mesh(jax.tree_util.tree_leaves(sim.state)[0])
+        mesh = sh.batch_mesh(sim.state)
         text = lambda fn: fn.lower(sim.params, sim.state, steps_spec(sim.state)).compile().as_text()
         print(json.dumps(dict(mesh=mesh is not None, by_device=text(chunk_fn(model, mesh)),
                               partitioned=text(chunk_fn(model)))))

@@ -1,4 +1,4 @@
-"""Where the contact pass stores an intermediate: a materialisation point for XLA.
+"""Where the contact pass stores its intermediates: a materialisation point for XLA.
 
 XLA's CPU backend fuses an elementwise chain into every consumer that reads it: the
 per-slot contact chain (slot geometry, pair weights, Hertz and tangential laws) is

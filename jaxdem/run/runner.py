@@ -133,8 +133,7 @@ def rebuild_lists(model: Model, params: Params, state: SimState) -> SimState:
         fresh = build(model, p, s.grains, old)
         return s.replace(contacts=fresh)
 
-    mesh = batch_mesh(jax.tree_util.tree_leaves(state)[0])
-    return jax.jit(over_batch(jax.vmap(one), mesh, batched=2))(params, state)
+    return jax.jit(over_batch(jax.vmap(one), batch_mesh(state), batched=2))(params, state)
 
 
 @dataclasses.dataclass
@@ -184,7 +183,7 @@ class Runner:
                tuple((x.shape, str(x.dtype)) for x in leaves), placement)
         if key not in _COMPILED:
             t0 = time.perf_counter()
-            _COMPILED[key] = chunk_fn(model, batch_mesh(leaves[0])).lower(
+            _COMPILED[key] = chunk_fn(model, batch_mesh(state)).lower(
                 self.params, state, steps_spec(state)).compile()
             self.compile_seconds += time.perf_counter() - t0
         return _COMPILED[key]

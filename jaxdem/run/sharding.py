@@ -55,10 +55,11 @@ def batch_sharding(devices=None) -> Optional[NamedSharding]:
     return NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
 
 
-def batch_mesh(x) -> Optional[Mesh]:
-    """The mesh a batch leaf ``x`` (any array) has its batch axis split over, or None
-    (one device, or not split)."""
-    sharding = getattr(x, "sharding", None)
+def batch_mesh(tree) -> Optional[Mesh]:
+    """The mesh a batch pytree (every leaf batch-leading, placed by :func:`put_batch`) has
+    its batch axis split over, or None (one device, or not split)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    sharding = getattr(leaves[0], "sharding", None) if leaves else None
     if (isinstance(sharding, NamedSharding) and sharding.mesh.size > 1
             and tuple(sharding.spec)[:1] == (BATCH_AXIS,)):
         return sharding.mesh
@@ -372,9 +373,8 @@ def choose_layout(scenes, model, chunk_steps: int, sharding, max_batch: int = 0,
     full = padded_size(len(largest), devices)
     group_model = model if batching == "grid" else grid_model([scenes[i] for i in largest])
     sim = placed_batch(scenes, largest, full, group_model, sharding)
-    mesh = batch_mesh(jax.tree_util.tree_leaves(sim.state)[0])
-    compiled = chunk_fn(group_model, mesh).lower(sim.params, sim.state,
-                                                 steps_spec(sim.state)).compile()
+    compiled = chunk_fn(group_model, batch_mesh(sim.state)).lower(
+        sim.params, sim.state, steps_spec(sim.state)).compile()
     total = compiled_bytes(compiled)
     per_device = full // devices
     per_point = (total / per_device) if total else 3.0 * tree_bytes((sim.params, sim.state)) / full
